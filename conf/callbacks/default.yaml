@@ -1,0 +1,12 @@
+metrics:
+  _target_: dmm_align.metrics.callback.RegistrationMetricsCallback
+  # matr: 2D3D-MATR (IR 5 cm, FMR 0.1, RMSE 10 cm); diff2i2p: (2.5 cm, 0.25, 3 cm)
+  thresholds: matr
+  # false: pixels without valid query depth count as IR outliers (as 2D3D-MATR's eval.py)
+  mask_invalid_depth: false
+  write_dir: ${paths.run_dir}
+checkpoint:
+  _target_: lightning.pytorch.callbacks.ModelCheckpoint
+  dirpath: ${paths.run_dir}/checkpoints
+  save_last: true
+  save_top_k: 0

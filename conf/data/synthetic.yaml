@@ -1,0 +1,10 @@
+# The embedded benchmark: procedural rooms rendered on the CPU into the 7-Scenes layout on first use
+# (into paths.cache_dir, keyed by a hash of the generator parameters).
+defaults:
+  - /schema/data@_here_
+  - _self_
+
+name: synthetic
+reader:
+  _target_: dmm_align.data.datasets.SyntheticRooms
+  generator: {}

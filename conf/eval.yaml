@@ -1,0 +1,29 @@
+# dmm-align eval: evaluate a preset (model=...) or a checkpoint (ckpt_path=...) on a split.
+defaults:
+  - paths: default
+  - scale: cpu
+  - data: synthetic
+  - model: oracle
+  - trainer: cpu
+  - logger: wandb_offline
+  - callbacks: default
+  - experiment: null
+  - ablation: null
+  - _self_
+  - override hydra/help: dmm
+
+task_name: eval
+seed: 0
+# a trained checkpoint: the model is rebuilt from the config stored inside it
+ckpt_path: null
+split: test
+test_ransac_iterations: 50000
+
+hydra:
+  run:
+    dir: ${paths.output_dir}/${task_name}/${now:%Y-%m-%d_%H-%M-%S}
+  sweep:
+    dir: ${paths.output_dir}/${task_name}-multirun/${now:%Y-%m-%d_%H-%M-%S}
+    subdir: ${hydra.job.num}
+  job:
+    chdir: false

@@ -1,0 +1,1 @@
+# No experiment logger (metrics.json and metrics.md are still written).

@@ -1,0 +1,16 @@
+# Coarse patch matching shared by every coarse-to-fine formulation.
+_target_: dmm_align.models.matching.coarse.CoarseMatching
+img_dim: ${scale.feature_dim_c}
+# KPConv-FPN's coarsest width: init_dim * 2^num_stages
+pcd_dim: ${dmm_mul:16,${scale.pcd_init_dim}}
+hidden_dim: ${scale.hidden_dim}
+num_heads: ${scale.num_heads}
+num_blocks: 3
+num_frequencies: 6
+patch_size: ${scale.patch_size}
+patch_points: ${scale.patch_points}
+min_patch_points: 5
+topk: 3
+threshold: 0.2
+fallback_pairs: 96
+max_train_pairs: 128

@@ -1,0 +1,10 @@
+# Partial doubly stochastic + a learnable SuperGlue-style dustbin row and column.
+defaults:
+  - /model/coarse@coarse: default
+  - _self_
+
+_target_: dmm_align.models.matching.matchers.PartialDSDustbinMatching
+iterations: 100
+init_alpha: 1.0
+extraction_threshold: 0.1
+num_candidates: 4

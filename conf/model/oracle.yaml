@@ -1,0 +1,18 @@
+# Ground-truth correspondences (+ optional pixel noise and outliers) through the real evaluation path:
+# the platform's self-check. Nothing to train.
+defaults:
+  - image_backbone: none
+  - point_backbone: none
+  - matching: oracle
+  - refinement: none
+  - hinge: none
+  - distillation: none
+  - pose_solver: ransac_p3p
+  - _self_
+
+_target_: dmm_align.models.module.RegistrationModule
+name: oracle
+loss_weights: {}
+optimizer: null
+scheduler: null
+val_ransac_iterations: 1000

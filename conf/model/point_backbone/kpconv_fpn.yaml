@@ -1,0 +1,9 @@
+_target_: dmm_align.models.point.kpconv_fpn.KPConvFPN
+init_dim: ${scale.pcd_init_dim}
+fine_dim: ${scale.feature_dim_f}
+num_stages: 4
+voxel_size: ${scale.voxel_size}
+kernel_size: 15
+radius_factor: 2.5
+sigma_factor: 2.0
+neighbor_limits: ${scale.neighbor_limits}

@@ -1,0 +1,31 @@
+# dmm-align train: fit a model, then test it with the protocol settings.
+# Order matters: later entries override earlier ones; `experiment` and `ablation` come last.
+defaults:
+  - paths: default
+  - scale: cpu
+  - data: synthetic
+  - model: oracle
+  - trainer: cpu
+  - logger: wandb_offline
+  - callbacks: default
+  - experiment: null
+  - ablation: null
+  - _self_
+  - override hydra/help: dmm
+
+task_name: train
+seed: 0
+# a checkpoint to resume from; when null and <run dir>/checkpoints/last.ckpt exists, training resumes from it
+ckpt_path: null
+test_after_fit: true
+# RANSAC iterations of the final test (the protocol's 50000)
+test_ransac_iterations: 50000
+
+hydra:
+  run:
+    dir: ${paths.output_dir}/${task_name}/${now:%Y-%m-%d_%H-%M-%S}
+  sweep:
+    dir: ${paths.output_dir}/${task_name}-multirun/${now:%Y-%m-%d_%H-%M-%S}
+    subdir: ${hydra.job.num}
+  job:
+    chdir: false

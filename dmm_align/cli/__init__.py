@@ -1,0 +1,1 @@
+"""The ``dmm-align`` command line."""

@@ -1,0 +1,74 @@
+"""``dmm-align``: one console script with subcommands.
+
+``train`` and ``eval`` take Hydra overrides (``key=value``, ``group=option``, ``-m`` for multirun);
+the other subcommands take ordinary options. ``dmm-align <command> --help`` explains each.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+
+__all__ = ["main", "build_parser"]
+
+_DESCRIPTION = """\
+DMM-Align: closed-loop 2D-3D registration (image + point cloud + intrinsics -> camera pose).
+
+Commands:
+  train       train a model (Hydra overrides, e.g. `dmm-align train data=redkitchen model=matr_baseline`)
+  eval        evaluate a model or checkpoint (e.g. `dmm-align eval model=oracle data=synthetic`)
+  components  list the registered components per axis and their config options
+  prepare     build a pair index from raw frames (e.g. `dmm-align prepare 7scenes --root RAW --out DIR`)
+
+`dmm-align train --help` and `dmm-align eval --help` list the config groups and their options.
+Each run writes into its Hydra run folder (move it with hydra.run.dir=...): config.yaml, metrics.json,
+metrics.md, checkpoints/last.ckpt and the offline wandb run.
+"""
+
+
+def _hydra_command(name: str) -> None:
+    from dmm_align.cli.run import hydra_entry
+
+    hydra_entry(name)
+
+
+def _components(args: argparse.Namespace) -> int:
+    from dmm_align.cli.components import print_components
+
+    return print_components(args.axis)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="dmm-align", description=_DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    sub = parser.add_subparsers(dest="command", metavar="<command>")
+    sub.add_parser("train", help="train a model (Hydra overrides)", add_help=False)
+    sub.add_parser("eval", help="evaluate a model or checkpoint (Hydra overrides)", add_help=False)
+    components = sub.add_parser("components", help="list registered components per axis")
+    components.add_argument("axis", nargs="?", help="show only this axis")
+    components.set_defaults(func=_components)
+    from dmm_align.cli import prepare
+
+    prepare.add_parser(sub)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] in ("train", "eval"):
+        command = argv[0]
+        sys.argv = [f"dmm-align {command}", *argv[1:]]
+        _hydra_command(command)
+        return 0
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.command is None:
+        parser.print_help()
+        return 0
+    return int(args.func(args) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

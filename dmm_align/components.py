@@ -1,0 +1,11 @@
+"""Imports every module that registers a component, so the registry is complete."""
+
+import dmm_align.data.datasets  # noqa: F401
+import dmm_align.data.rgbdv2  # noqa: F401
+import dmm_align.data.sevenscenes_official  # noqa: F401
+import dmm_align.models.identity  # noqa: F401
+import dmm_align.models.image.resnet_fpn  # noqa: F401
+import dmm_align.models.matching.matchers  # noqa: F401
+import dmm_align.models.oracle  # noqa: F401
+import dmm_align.models.point.kpconv_fpn  # noqa: F401
+import dmm_align.models.pose_solvers  # noqa: F401

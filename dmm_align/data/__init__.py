@@ -1,0 +1,1 @@
+"""Datasets: readers of raw frames, pair construction, pair indices and DataModules."""

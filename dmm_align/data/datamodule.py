@@ -1,0 +1,201 @@
+"""One LightningDataModule for every dataset: it resolves a prepared folder (preparing one on demand)
+and serves train / val / test pairs."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+import lightning as L
+import numpy as np
+from torch.utils.data import DataLoader
+
+from dmm_align.data.dataset import AugmentConfig, PairDataset, collate_pairs
+from dmm_align.data.errors import DataError
+from dmm_align.data.index import PairIndex, PairRecord
+from dmm_align.data.pairs import PairParams
+from dmm_align.data.prepare import prepare_pairs
+from dmm_align.data.readers import FrameReader
+from dmm_align.paths import resolve_path
+
+__all__ = ["PairDataModule"]
+
+log = logging.getLogger(__name__)
+
+
+class PairDataModule(L.LightningDataModule):
+    """Serves pairs of one dataset.
+
+    Folder keys, one meaning each: ``root`` is a folder written by ``prepare``; ``raw_root`` holds raw
+    frames; with only ``raw_root`` (or a dataset default), the pairs are prepared into
+    ``cache_dir/<name>-<hash of the prepare parameters>``. ``test_root`` names another prepared folder
+    for testing; otherwise test = the index's ``test`` split, or ``val`` when it has none.
+
+    Args:
+        reader: the dataset's reader (the ``dataset`` axis).
+        name: dataset name.
+        root, raw_root, test_root, cache_dir: folders (relative ones resolve from the repository root).
+        splits: split specification for ``prepare`` (None: the dataset's default).
+        pairs: :class:`PairParams` fields.
+        pose_tolerance: rigidity tolerance for poses.
+        on_bad_frame: ``error`` or ``skip``.
+        image_height, image_width: network input size.
+        grayscale: 1-channel input.
+        point_cap: points per cloud at most.
+        batch_size, num_workers: loader settings.
+        augment: :class:`AugmentConfig` fields (training only).
+        occlusion_ratio, occlusion_ball_radius: occlusion degradation of every split (0 = off).
+        max_pairs: split -> cap on the number of pairs (evenly spaced subset), None for all.
+        seed: base seed of the per-sample randomness.
+        progress: show progress bars while preparing.
+    """
+
+    def __init__(
+        self,
+        reader: FrameReader,
+        name: str,
+        root: str | None = None,
+        raw_root: str | None = None,
+        test_root: str | None = None,
+        cache_dir: str = ".cache",
+        splits: dict[str, list[str]] | None = None,
+        pairs: dict[str, Any] | None = None,
+        pose_tolerance: float = 1e-3,
+        on_bad_frame: str = "error",
+        image_height: int = 480,
+        image_width: int = 640,
+        grayscale: bool = True,
+        point_cap: int | None = None,
+        batch_size: int = 1,
+        num_workers: int = 0,
+        augment: dict[str, Any] | None = None,
+        occlusion_ratio: float = 0.0,
+        occlusion_ball_radius: float = 0.15,
+        max_pairs: dict[str, int | None] | None = None,
+        seed: int = 0,
+        progress: bool = True,
+    ) -> None:
+        super().__init__()
+        self.reader = reader
+        self.name = name
+        self.root = resolve_path(root)
+        self.raw_root = resolve_path(raw_root)
+        self.test_root = resolve_path(test_root)
+        self.cache_dir = resolve_path(cache_dir)
+        self.splits = None if splits is None else {k: list(v) for k, v in dict(splits).items()}
+        self.pair_params = PairParams(**dict(pairs or {}))
+        self.pose_tolerance = pose_tolerance
+        self.on_bad_frame = on_bad_frame
+        self.image_size = (image_height, image_width)
+        self.grayscale = grayscale
+        self.point_cap = point_cap
+        self.batch_size = batch_size
+        self.num_workers = num_workers
+        self.augment = AugmentConfig(**dict(augment or {}))
+        self.occlusion_ratio = occlusion_ratio
+        self.occlusion_ball_radius = occlusion_ball_radius
+        self.max_pairs = dict(max_pairs or {})
+        self.seed = seed
+        self.progress = progress
+        self._index: PairIndex | None = None
+        self._test_index: PairIndex | None = None
+
+    # ------------------------------------------------------------------ folders
+    def _prepared_root(self, raw_root: Path) -> Path:
+        key_source = {
+            "dataset": self.name,
+            "raw_root": str(raw_root),
+            "splits": self.splits,
+            "pairs": asdict(self.pair_params),
+            "pose_tolerance": self.pose_tolerance,
+            "on_bad_frame": self.on_bad_frame,
+        }
+        key = hashlib.sha1(json.dumps(key_source, sort_keys=True).encode()).hexdigest()[:12]
+        return self.cache_dir / f"{self.name}-{key}"
+
+    def _raw_root(self) -> Path:
+        if self.raw_root is not None:
+            return self.raw_root
+        default = getattr(self.reader, "default_raw_root", None)
+        raw_root = default(self.cache_dir) if default is not None else None
+        if raw_root is None:
+            raise DataError(None, f"data.root or data.raw_root must be set for dataset {self.name!r}")
+        if not Path(raw_root).is_dir():
+            raise DataError(raw_root, f"raw frames of dataset {self.name!r} not found; set data.raw_root or data.root")
+        return Path(raw_root)
+
+    def index(self) -> PairIndex:
+        """The pair index, prepared on first use when only raw frames are given."""
+        if self._index is None:
+            if self.root is not None:
+                self._index = PairIndex.read(self.root, self.raw_root)
+            else:
+                raw_root = self._raw_root()
+                out = self._prepared_root(raw_root)
+                if (out / "index.json").is_file():
+                    self._index = PairIndex.read(out)
+                else:
+                    report = prepare_pairs(
+                        self.name, self.reader, raw_root, out, self.pair_params, self.splits,
+                        self.pose_tolerance, self.on_bad_frame, self.progress,
+                    )
+                    log.info("prepared %s: %s", self.name, report.summary())
+                    self._index = report.index
+        return self._index
+
+    def records(self, split: str) -> list[PairRecord]:
+        """Records of ``split`` (test falls back to val; ``max_pairs`` applied)."""
+        if split == "test" and self.test_root is not None:
+            if self._test_index is None:
+                self._test_index = PairIndex.read(self.test_root)
+            index = self._test_index
+        else:
+            index = self.index()
+        name = "val" if split == "test" and "test" not in index.splits else split
+        records = index.records(name)
+        if not records:
+            raise DataError(index.path, f"split {name!r} has no pairs")
+        cap = self.max_pairs.get(split)
+        if cap is not None and len(records) > cap:
+            records = [records[i] for i in np.linspace(0, len(records) - 1, cap).round().astype(int)]
+        return records
+
+    # ------------------------------------------------------------------ loaders
+    def dataset(self, split: str) -> PairDataset:
+        return PairDataset(
+            self.records(split),
+            self.image_size,
+            grayscale=self.grayscale,
+            point_cap=self.point_cap,
+            augment=self.augment if split == "train" else None,
+            occlusion_ratio=self.occlusion_ratio,
+            occlusion_ball_radius=self.occlusion_ball_radius,
+            pose_tolerance=self.pose_tolerance,
+            seed=self.seed,
+        )
+
+    def _loader(self, split: str, shuffle: bool) -> DataLoader:
+        return DataLoader(
+            self.dataset(split),
+            batch_size=self.batch_size,
+            shuffle=shuffle,
+            num_workers=self.num_workers,
+            collate_fn=collate_pairs,
+            persistent_workers=self.num_workers > 0,
+        )
+
+    def prepare_data(self) -> None:
+        self.index()
+
+    def train_dataloader(self) -> DataLoader:
+        return self._loader("train", shuffle=True)
+
+    def val_dataloader(self) -> DataLoader:
+        return self._loader("val", shuffle=False)
+
+    def test_dataloader(self) -> DataLoader:
+        return self._loader("test", shuffle=False)

@@ -1,0 +1,164 @@
+"""A torch Dataset over pair records and the collate function that builds :class:`PairBatch`."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+from dmm_align.data.errors import DataError
+from dmm_align.data.frames import check_depth_matches, check_rigid, read_color, read_depth, read_gray
+from dmm_align.data.index import PairRecord
+from dmm_align.data.transforms import augment_cloud, cap_points, occlude_cloud
+from dmm_align.types import PairBatch
+
+__all__ = ["AugmentConfig", "PairSample", "PairDataset", "collate_pairs", "load_cloud"]
+
+
+@dataclass(frozen=True)
+class AugmentConfig:
+    """Training augmentation (the reference's defaults)."""
+
+    enabled: bool = True
+    max_angle: float = 0.18137993642342178  # 0.1 * pi / sqrt(3)
+    translation_sigma: float = 0.05773502691896258  # 0.1 / sqrt(3)
+    point_noise: float = 0.005
+
+
+@dataclass(frozen=True)
+class PairSample:
+    """One loaded pair (see :class:`PairBatch` for the fields)."""
+
+    image: torch.Tensor
+    depth: torch.Tensor
+    intrinsics: torch.Tensor
+    image_scale: torch.Tensor
+    points: torch.Tensor
+    cloud_to_image: torch.Tensor
+    scene: str
+    pair_id: str
+    overlap: float
+
+
+def load_cloud(path: Path) -> np.ndarray:
+    """Reads an (N, 3) .npy cloud, with a clear error for a missing or malformed file."""
+    path = Path(path)
+    if not path.is_file():
+        raise DataError(path, "point cloud file not found")
+    try:
+        points = np.load(path)
+    except (ValueError, OSError) as error:
+        raise DataError(path, f"cannot read the point cloud: {error}") from None
+    if points.ndim != 2 or points.shape[1] < 3 or len(points) == 0:
+        raise DataError(path, f"expected a non-empty (N, 3) point array, got shape {points.shape}")
+    points = points[:, :3].astype(np.float32)
+    if not np.isfinite(points).all():
+        raise DataError(path, "point cloud contains NaN or inf")
+    return points
+
+
+class PairDataset(Dataset):
+    """Loads pairs for the network.
+
+    Args:
+        records: the pairs.
+        image_size: (h, w) of the network input; the image is resized, the depth stays at full size.
+        grayscale: 1-channel input (the reference) instead of RGB.
+        point_cap: at most this many points per cloud (random subset), None for all.
+        augment: training augmentation, None for none.
+        occlusion_ratio: share of the cloud removed in local balls (0 = off).
+        occlusion_ball_radius: radius of those balls, metres.
+        pose_tolerance: rigidity tolerance of the ground truth.
+        seed: base seed; sample i draws from ``(seed, i)`` (and, when augmenting, a per-process count of
+            draws, so each epoch sees new augmentations), so evaluation is deterministic.
+    """
+
+    def __init__(
+        self,
+        records: list[PairRecord],
+        image_size: tuple[int, int],
+        grayscale: bool = True,
+        point_cap: int | None = None,
+        augment: AugmentConfig | None = None,
+        occlusion_ratio: float = 0.0,
+        occlusion_ball_radius: float = 0.15,
+        pose_tolerance: float = 1e-3,
+        seed: int = 0,
+    ) -> None:
+        self.records = records
+        self.image_size = tuple(image_size)
+        self.grayscale = grayscale
+        self.point_cap = point_cap
+        self.augment = augment if augment is not None and augment.enabled else None
+        self.occlusion_ratio = occlusion_ratio
+        self.occlusion_ball_radius = occlusion_ball_radius
+        self.pose_tolerance = pose_tolerance
+        self.seed = seed
+        self._draws = 0
+
+    def __len__(self) -> int:
+        return len(self.records)
+
+    def _image(self, record: PairRecord) -> tuple[np.ndarray, tuple[int, int]]:
+        image = read_gray(record.image_file) if self.grayscale else read_color(record.image_file)
+        original = image.shape[:2]
+        height, width = self.image_size
+        if original != (height, width):
+            image = cv2.resize(image, (width, height), interpolation=cv2.INTER_AREA)
+        image = image.astype(np.float32) / 255.0
+        image = image - image.mean(axis=(0, 1), keepdims=True)
+        image = image[None] if image.ndim == 2 else image.transpose(2, 0, 1)
+        return image, original
+
+    def __getitem__(self, index: int) -> PairSample:
+        record = self.records[index]
+        self._draws += 1
+        rng = np.random.default_rng([self.seed, index, self._draws if self.augment else 0])
+        image, original = self._image(record)
+        depth = read_depth(record.depth_file, record.depth_scale)
+        check_depth_matches(depth, record.depth_file, original, record.image_file)
+        points = load_cloud(record.cloud_file)
+        cloud_to_image = check_rigid(record.cloud_to_image, f"{record.pair_id} cloud_to_image", self.pose_tolerance)
+        if self.occlusion_ratio > 0:
+            points = occlude_cloud(points, self.occlusion_ratio, rng, self.occlusion_ball_radius)
+        points = cap_points(points, self.point_cap, rng)
+        if self.augment is not None:
+            points, cloud_to_image = augment_cloud(
+                points, cloud_to_image, rng, self.augment.max_angle, self.augment.translation_sigma, self.augment.point_noise
+            )
+        height, width = self.image_size
+        scale = np.array([width / original[1], height / original[0]], dtype=np.float32)
+        return PairSample(
+            image=torch.from_numpy(np.ascontiguousarray(image)),
+            depth=torch.from_numpy(depth),
+            intrinsics=torch.from_numpy(record.intrinsics.astype(np.float32)),
+            image_scale=torch.from_numpy(scale),
+            points=torch.from_numpy(np.ascontiguousarray(points)),
+            cloud_to_image=torch.from_numpy(cloud_to_image.astype(np.float32)),
+            scene=record.scene_name,
+            pair_id=record.pair_id,
+            overlap=record.overlap,
+        )
+
+
+def collate_pairs(samples: list[PairSample]) -> PairBatch:
+    """Stacks images and depths, packs clouds with per-sample lengths."""
+    depth_shapes = {tuple(s.depth.shape) for s in samples}
+    if len(depth_shapes) > 1:
+        raise DataError(None, f"cannot batch query depths of different sizes {sorted(depth_shapes)}; use batch_size=1")
+    return PairBatch(
+        image=torch.stack([s.image for s in samples]),
+        depth=torch.stack([s.depth for s in samples]),
+        intrinsics=torch.stack([s.intrinsics for s in samples]),
+        image_scale=torch.stack([s.image_scale for s in samples]),
+        points=torch.cat([s.points for s in samples]),
+        lengths=torch.tensor([len(s.points) for s in samples], dtype=torch.long),
+        cloud_to_image=torch.stack([s.cloud_to_image for s in samples]),
+        scene=[s.scene for s in samples],
+        pair_id=[s.pair_id for s in samples],
+        overlap=torch.tensor([s.overlap for s in samples], dtype=torch.float32),
+    )

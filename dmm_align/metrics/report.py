@@ -1,0 +1,196 @@
+"""Writes registration summaries: ``metrics.json`` (schema 1), a Markdown table and a rich table.
+
+``metrics.json``::
+
+    {"schema": 1, "split": "test", "pose_source": "ransac",
+     "thresholds": {"preset", "inlier_m", "fmr_ratio", "rmse_m", "max_depth_m", "mask_invalid_depth"},
+     "overall": {"IR", "FMR", "RR", "PIR", "RRE_deg", "RTE_m"},
+     "per_scene": {scene: {"IR", "FMR", "RR", "PIR", "RRE_deg", "RTE_m", "num_pairs"}},
+     "num_pairs": N, "num_failed": F}
+
+Fractions are in [0, 1]; undefined values (PIR without patches, RRE/RTE without a registered pair) are null.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import tempfile
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+from dmm_align.metrics.torchmetrics_ import METRIC_NAMES
+
+__all__ = [
+    "METRICS_SCHEMA",
+    "summary_to_dict",
+    "write_metrics_json",
+    "read_metrics_json",
+    "write_metrics_markdown",
+    "markdown_table",
+    "rich_table",
+]
+
+METRICS_SCHEMA = 1
+_TOP_KEYS = (
+    "schema", "split", "pose_source", "thresholds", "overall", "per_scene", "num_pairs", "num_failed"
+)
+_PERCENT = ("IR", "FMR", "RR", "PIR")
+
+
+def _clean(value: Any) -> Any:
+    """JSON-safe values: non-finite floats -> None."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, Mapping):
+        return {str(k): _clean(v) for k, v in value.items()}
+    return value
+
+
+def summary_to_dict(
+    summary: Mapping[str, Any], split: str | None = None, pose_source: str | None = None
+) -> dict[str, Any]:
+    """The ``metrics.json`` document of a summary (a :class:`RegistrationSummary` or such a document)."""
+    source = dict(summary)
+    overall = {key: source["overall"].get(key) for key in METRIC_NAMES}
+    per_scene = {
+        scene: {**{key: values.get(key) for key in METRIC_NAMES}, "num_pairs": int(values["num_pairs"])}
+        for scene, values in source["per_scene"].items()
+    }
+    document = {
+        "schema": METRICS_SCHEMA,
+        "split": split if split is not None else source.get("split"),
+        "pose_source": pose_source if pose_source is not None else source.get("pose_source"),
+        "thresholds": dict(source.get("thresholds", {})),
+        "overall": overall,
+        "per_scene": per_scene,
+        "num_pairs": int(source["num_pairs"]),
+        "num_failed": int(source["num_failed"]),
+    }
+    return _clean(document)
+
+
+def _atomic_write(path: Path, text: str) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    handle, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(handle, "w", encoding="utf-8") as file:
+            file.write(text)
+            file.flush()
+            os.fsync(file.fileno())
+        os.replace(tmp_name, path)
+    except BaseException:
+        if os.path.exists(tmp_name):
+            os.unlink(tmp_name)
+        raise
+
+
+def write_metrics_json(
+    path: str | os.PathLike[str],
+    summary: Mapping[str, Any],
+    split: str,
+    pose_source: str | None = None,
+) -> Path:
+    """Writes ``metrics.json`` atomically (temporary file + ``os.replace``) and returns its path.
+
+    Args:
+        path: the file to write.
+        summary: the epoch summary.
+        split: dataset split evaluated ("test", "val", ...).
+        pose_source: solver of the evaluated poses; the summary's own when None.
+    """
+    path = Path(path)
+    document = summary_to_dict(summary, split, pose_source)
+    _atomic_write(path, json.dumps(document, indent=2, allow_nan=False) + "\n")
+    return path
+
+
+def read_metrics_json(path: str | os.PathLike[str]) -> dict[str, Any]:
+    """Reads a ``metrics.json`` and checks its schema (raises ValueError on a mismatch)."""
+    document = json.loads(Path(path).read_text(encoding="utf-8"))
+    if document.get("schema") != METRICS_SCHEMA or set(document) != set(_TOP_KEYS):
+        raise ValueError(f"{path}: not a schema-{METRICS_SCHEMA} metrics.json (keys {list(document)})")
+    return document
+
+
+def _format(key: str, value: Any) -> str:
+    if value is None:
+        return "-"
+    if key in _PERCENT:
+        return f"{100.0 * value:.1f}"
+    if key == "RRE_deg":
+        return f"{value:.2f}"
+    if key == "RTE_m":
+        return f"{value:.3f}"
+    return str(value)
+
+
+_HEADERS = ("Scene", "IR (%)", "FMR (%)", "RR (%)", "PIR (%)", "RRE (deg)", "RTE (m)", "Pairs")
+
+
+def _rows(summary: Mapping[str, Any]) -> list[list[str]]:
+    document = summary_to_dict(summary)
+    rows = [
+        [scene, *(_format(key, values[key]) for key in METRIC_NAMES), str(values["num_pairs"])]
+        for scene, values in document["per_scene"].items()
+    ]
+    overall = document["overall"]
+    rows.append(["Mean", *(_format(key, overall[key]) for key in METRIC_NAMES), str(document["num_pairs"])])
+    return rows
+
+
+def markdown_table(summary: Mapping[str, Any]) -> str:
+    """A Markdown table: one row per scene and a ``Mean`` row (unweighted over scenes); IR/FMR/RR/PIR in
+    percent with one decimal, RRE in degrees, RTE in metres, ``-`` where undefined."""
+    rule = "|" + "|".join(["---"] + ["---:"] * (len(_HEADERS) - 1)) + "|"
+    lines = ["| " + " | ".join(_HEADERS) + " |", rule]
+    lines += ["| " + " | ".join(row) + " |" for row in _rows(summary)]
+    return "\n".join(lines) + "\n"
+
+
+def _caption(document: Mapping[str, Any]) -> str:
+    thresholds = document.get("thresholds", {})
+    parts = [f"split: {document.get('split')}", f"pose: {document.get('pose_source')}"]
+    if thresholds:
+        masked = thresholds.get("mask_invalid_depth")
+        invalid = "invalid depth masked" if masked else "invalid depth = outlier"
+        parts.append(
+            f"thresholds: {thresholds.get('preset') or 'custom'} "
+            f"(IR < {100 * thresholds['inlier_m']:.1f} cm, FMR: IR >= {100 * thresholds['fmr_ratio']:.0f} %, "
+            f"RR: RMSE < {100 * thresholds['rmse_m']:.1f} cm, {invalid})"
+        )
+    parts.append(f"{document['num_pairs']} pairs, {document['num_failed']} pose failures")
+    return "; ".join(parts)
+
+
+def write_metrics_markdown(
+    path: str | os.PathLike[str],
+    summary: Mapping[str, Any],
+    split: str,
+    pose_source: str | None = None,
+) -> Path:
+    """Writes ``metrics.md`` (a caption with the protocol, then :func:`markdown_table`) atomically."""
+    path = Path(path)
+    document = summary_to_dict(summary, split, pose_source)
+    text = f"# Registration metrics\n\n{_caption(document)}\n\n{markdown_table(document)}"
+    _atomic_write(path, text)
+    return path
+
+
+def rich_table(
+    summary: Mapping[str, Any], title: str | None = "Registration metrics"
+) -> Any:
+    """The same table as :func:`markdown_table` as a ``rich.table.Table`` for terminal printing."""
+    from rich.table import Table
+
+    table = Table(title=title)
+    for index, header in enumerate(_HEADERS):
+        table.add_column(header, justify="left" if index == 0 else "right")
+    rows = _rows(summary)
+    for row in rows[:-1]:
+        table.add_row(*row)
+    table.add_section()
+    table.add_row(*rows[-1], style="bold")
+    return table

@@ -1,0 +1,212 @@
+"""Registration metrics accumulated over an epoch as a ``torchmetrics.Metric``.
+
+Aggregation (as the 2D3D-MATR / Diff2I2P tables): every metric is averaged over the pairs of a scene, and
+``overall`` is the unweighted mean of the scene means. RRE / RTE are means over the *registered* pairs
+(RR hit) of a scene, None for a scene without one; their overall value is the mean over the scenes that
+have one. PIR is the mean over the pairs that have patches, None when no pair had any.
+"""
+
+from __future__ import annotations
+
+import math
+import zlib
+from collections.abc import Mapping
+from dataclasses import replace
+from typing import Any, TypedDict
+
+import torch
+import torchmetrics
+from torch import Tensor
+from torchmetrics.utilities import dim_zero_cat
+
+from dmm_align.metrics.registration import (
+    PairMetrics,
+    Thresholds,
+    evaluate_step,
+    get_thresholds,
+    preset_name,
+)
+from dmm_align.types import StepOutput
+
+__all__ = ["METRIC_NAMES", "RegistrationSummary", "RegistrationMetrics", "scene_id"]
+
+METRIC_NAMES: tuple[str, ...] = ("IR", "FMR", "RR", "PIR", "RRE_deg", "RTE_m")
+"""Keys of ``overall`` and of each ``per_scene`` entry (which adds ``num_pairs``)."""
+
+_VALUE_STATES: tuple[str, ...] = ("ir", "fmr", "rr", "pir", "rre", "rte", "rmse", "success", "num_corr")
+
+
+def scene_id(name: str) -> int:
+    """A stable integer id of a scene name (CRC-32), the same in every process."""
+    return zlib.crc32(name.encode("utf-8"))
+
+
+class RegistrationSummary(TypedDict):
+    """Epoch summary, a plain dict (fractions in [0, 1]; metres; degrees).
+
+    A dict rather than a dataclass: torchmetrics passes ``compute()``'s result through
+    ``apply_to_collection``, which rejects frozen dataclasses, and the tasks read it with ``.get``.
+
+    Keys:
+        overall: ``{IR, FMR, RR, PIR, RRE_deg, RTE_m}``, unweighted means over scenes; None where undefined.
+        per_scene: ``{scene: {IR, FMR, RR, PIR, RRE_deg, RTE_m, num_pairs}}``, scenes sorted by name.
+        num_pairs: pairs evaluated.
+        num_failed: pairs on which the pose solver failed.
+        thresholds: ``{preset, inlier_m, fmr_ratio, rmse_m, max_depth_m, mask_invalid_depth}``.
+        pose_source: solver that produced the evaluated poses ("ransac", ...), None when unknown.
+    """
+
+    overall: dict[str, float | None]
+    per_scene: dict[str, dict[str, Any]]
+    num_pairs: int
+    num_failed: int
+    thresholds: dict[str, Any]
+    pose_source: str | None
+
+
+def _mean(values: Tensor) -> float | None:
+    """Mean of the finite entries; None when there is none."""
+    values = values[torch.isfinite(values)]
+    return float(values.mean()) if values.numel() else None
+
+
+def _mean_of(values: list[float | None]) -> float | None:
+    kept = [v for v in values if v is not None and math.isfinite(v)]
+    return sum(kept) / len(kept) if kept else None
+
+
+class RegistrationMetrics(torchmetrics.Metric):
+    """IR / FMR / RR / PIR / RRE / RTE of every pair, summarized per scene and overall.
+
+    Per-pair values are list states concatenated across processes (``dist_reduce_fx="cat"``), with the
+    scene as a CRC-32 id; ``scene_names`` maps ids back to names and is merged across processes in
+    :meth:`compute` (an id no process can name is shown as ``scene_<id>``).
+
+    Args:
+        thresholds: preset name (``"matr"``, ``"diff2i2p"``), a mapping or a :class:`Thresholds`.
+        mask_invalid_depth: leave correspondences without valid depth out of IR instead of counting them as
+            outliers.
+        max_depth: query depths above this (metres) are invalid.
+        pose_key: evaluate ``step.extra_poses[pose_key]`` instead of ``step.pose``.
+
+    Example:
+        >>> metric = RegistrationMetrics("matr")
+        >>> # metric.update(step_output); summary = metric.compute(); summary["overall"]["RR"]
+    """
+
+    full_state_update = False
+    higher_is_better = None  # IR/FMR/RR/PIR up, RRE/RTE down
+    is_differentiable = False
+
+    def __init__(
+        self,
+        thresholds: str | Thresholds | Mapping[str, float] = "matr",
+        mask_invalid_depth: bool = False,
+        max_depth: float = 6.0,
+        pose_key: str | None = None,
+        **kwargs: Any,
+    ) -> None:
+        super().__init__(**kwargs)
+        self.thresholds = get_thresholds(thresholds)
+        self.mask_invalid_depth = bool(mask_invalid_depth)
+        self.max_depth = float(max_depth)
+        self.pose_key = pose_key
+        self.scene_names: dict[int, str] = {}
+        self.pose_sources: set[str] = set()
+        self.add_state("scene_ids", default=[], dist_reduce_fx="cat")
+        for name in _VALUE_STATES:
+            self.add_state(name, default=[], dist_reduce_fx="cat")
+
+    def reset(self) -> None:
+        super().reset()
+        self.pose_sources = set()
+
+    def update(self, step: StepOutput) -> None:  # type: ignore[override]
+        """Evaluates every pair of ``step`` (see :func:`dmm_align.metrics.registration.evaluate_step`)."""
+        if self.pose_key is not None:
+            step = replace(step, pose=step.extra_poses[self.pose_key])
+        self.pose_sources.add(step.pose.source)
+        self.update_pairs(evaluate_step(step, self.thresholds, self.mask_invalid_depth, self.max_depth))
+
+    def update_pairs(self, pairs: list[PairMetrics]) -> None:
+        """Adds already evaluated pairs."""
+        if not pairs:
+            return
+        ids = [scene_id(p.scene) for p in pairs]
+        for index, pair in zip(ids, pairs):
+            self.scene_names[index] = pair.scene
+        columns = {
+            "ir": [p.ir for p in pairs],
+            "fmr": [float(p.fmr_hit) for p in pairs],
+            "rr": [float(p.rr_hit) for p in pairs],
+            "pir": [math.nan if p.pir is None else p.pir for p in pairs],
+            "rre": [p.rre_deg for p in pairs],
+            "rte": [p.rte_m for p in pairs],
+            "rmse": [p.rmse for p in pairs],
+            "success": [float(p.pose_success) for p in pairs],
+            "num_corr": [float(p.num_correspondences) for p in pairs],
+        }
+        self.scene_ids.append(torch.tensor(ids, dtype=torch.long, device=self.device))
+        for name, values in columns.items():
+            getattr(self, name).append(torch.tensor(values, dtype=torch.float64, device=self.device))
+
+    def _merge_scene_names(self) -> None:
+        """Merges ``scene_names`` of all processes (compute runs on every rank, as the state sync does)."""
+        dist = torch.distributed
+        if not (self.sync_on_compute and dist.is_available() and dist.is_initialized()):
+            return
+        group = self.process_group
+        if dist.get_world_size(group) < 2:
+            return
+        gathered: list[dict[int, str] | None] = [None] * dist.get_world_size(group)
+        dist.all_gather_object(gathered, dict(self.scene_names), group=group)
+        for names in gathered:
+            self.scene_names.update(names or {})
+
+    def _threshold_dict(self) -> dict[str, Any]:
+        return {
+            "preset": preset_name(self.thresholds),
+            **self.thresholds.to_dict(),
+            "max_depth_m": self.max_depth,
+            "mask_invalid_depth": self.mask_invalid_depth,
+        }
+
+    def compute(self) -> RegistrationSummary:
+        """Per-scene means and their unweighted mean (see the module docstring)."""
+        self._merge_scene_names()
+        source = ", ".join(sorted(self.pose_sources)) if self.pose_sources else None
+        if isinstance(self.scene_ids, list) and not self.scene_ids:
+            overall = {name: None for name in METRIC_NAMES}
+            return RegistrationSummary(
+                overall=overall,
+                per_scene={},
+                num_pairs=0,
+                num_failed=0,
+                thresholds=self._threshold_dict(),
+                pose_source=source,
+            )
+        ids = dim_zero_cat(self.scene_ids)
+        values = {name: dim_zero_cat(getattr(self, name)) for name in _VALUE_STATES}
+        names = {int(i): self.scene_names.get(int(i), f"scene_{int(i)}") for i in torch.unique(ids).tolist()}
+        per_scene: dict[str, dict[str, Any]] = {}
+        for index, name in sorted(names.items(), key=lambda item: item[1]):
+            mask = ids == index
+            registered = mask & (values["rr"] > 0.5)
+            per_scene[name] = {
+                "IR": _mean(values["ir"][mask]),
+                "FMR": _mean(values["fmr"][mask]),
+                "RR": _mean(values["rr"][mask]),
+                "PIR": _mean(values["pir"][mask]),
+                "RRE_deg": _mean(values["rre"][registered]),
+                "RTE_m": _mean(values["rte"][registered]),
+                "num_pairs": int(mask.sum()),
+            }
+        overall = {key: _mean_of([scene[key] for scene in per_scene.values()]) for key in METRIC_NAMES}
+        return RegistrationSummary(
+            overall=overall,
+            per_scene=per_scene,
+            num_pairs=int(ids.numel()),
+            num_failed=int((values["success"] < 0.5).sum()),
+            thresholds=self._threshold_dict(),
+            pose_source=source,
+        )

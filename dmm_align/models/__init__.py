@@ -1,0 +1,1 @@
+"""Model components: backbones, matchers, hinges, distillation and pose solvers, one class per option."""

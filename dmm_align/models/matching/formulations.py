@@ -1,0 +1,682 @@
+"""Fine matching formulations: per candidate patch pair, scores -> an assignment with dustbin mass.
+
+Each candidate patch pair p gives a small proper matrix: rows are that image patch's m fine pixels, columns
+that point patch's n points, padded (``row_mask``, ``col_mask`` say which are real; m', n' count them).
+Every formulation returns a :class:`FineAssignment` whose ``log_assignment`` is ``(P, m + 1, n + 1)``: the
+inner block is the log assignment, the last column each row's unmatched (dustbin) mass and the last row
+each column's, so later stages read "dustbin mass" the same way for every formulation.
+
+Marginals of the real m' x n' block (after the iterations):
+
+============================  ==============================  ==============================
+formulation                   row sums                        column sums
+============================  ==============================  ==============================
+:class:`StrictDS`             min(m', n') / m'                min(m', n') / n'
+:class:`PartialDS`            <= 1                            <= 1
+:class:`PartialDSDustbin`     inner + dustbin = 1             inner + dustbin = 1
+:class:`MutualTopK`           hard mutual top-k x cosine      (not a transport plan)
+============================  ==============================  ==============================
+
+Everything runs in log space on finite values: padded entries hold a large finite negative
+(:func:`large_negative`) inside the iterations, so logsumexp never sees an all ``-inf`` row, and are set
+to ``-inf`` only in the returned ``log_assignment``.
+"""
+
+from __future__ import annotations
+
+import math
+from abc import ABC, abstractmethod
+from dataclasses import dataclass
+from typing import ClassVar
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+__all__ = [
+    "FineAssignment",
+    "FineFormulation",
+    "MutualTopK",
+    "StrictDS",
+    "PartialDS",
+    "PartialDSDustbin",
+    "RandomAssignment",
+    "extract_matches",
+    "topk_candidates",
+    "log_sinkhorn",
+    "log_partial_sinkhorn",
+    "unmatched_log_mass",
+    "assignment_nll",
+    "fine_circle_loss",
+    "large_negative",
+]
+
+UNMATCHED_EPS = 1e-6
+"""Floor of the unmatched mass 1 - sum, so its log (and the loss on it) stays finite."""
+
+
+def large_negative(dtype: torch.dtype) -> float:
+    """A finite stand-in for ``-inf``: its exp underflows to 0, yet a sum of a few never overflows."""
+    return torch.finfo(dtype).min / 16
+
+
+@dataclass(frozen=True)
+class FineAssignment:
+    """The output of a fine formulation for P patch pairs of m rows (pixels) x n columns (points).
+
+    Attributes:
+        log_assignment: (P, m + 1, n + 1) log assignment with a dustbin row and column appended. Without a
+            dustbin, the last column holds log(1 - row sum) (floored at ``UNMATCHED_EPS``), the last row the
+            same per column, and the corner is ``-inf``. Padded rows and columns are ``-inf``.
+        weights: (P, m, n) soft match weights in [0, 1], 0 on padding.
+        row_mask: (P, m) real rows.
+        col_mask: (P, n) real columns.
+        has_dustbin: whether the dustbin row/column are part of the transport problem (then a row's best
+            entry must also beat its dustbin mass to be extracted).
+        scores: (P, m, n) the formulation's input scores, for losses defined on them (mutual top-k).
+    """
+
+    log_assignment: Tensor
+    weights: Tensor
+    row_mask: Tensor
+    col_mask: Tensor
+    has_dustbin: bool = False
+    scores: Tensor | None = None
+
+    @property
+    def num_rows(self) -> int:
+        return int(self.weights.shape[1])
+
+    @property
+    def num_cols(self) -> int:
+        return int(self.weights.shape[2])
+
+    @property
+    def entry_mask(self) -> Tensor:
+        """(P, m, n) real entries."""
+        return self.row_mask[:, :, None] & self.col_mask[:, None, :]
+
+    @property
+    def row_dustbin(self) -> Tensor:
+        """(P, m) log dustbin (unmatched) mass of each row, ``-inf`` on padded rows."""
+        return self.log_assignment[:, : self.num_rows, self.num_cols]
+
+    @property
+    def col_dustbin(self) -> Tensor:
+        """(P, n) log dustbin (unmatched) mass of each column, ``-inf`` on padded columns."""
+        return self.log_assignment[:, self.num_rows, : self.num_cols]
+
+
+class FineFormulation(nn.Module, ABC):
+    """One option of the fine formulation: scores of each patch pair -> :class:`FineAssignment`, + its loss."""
+
+    has_dustbin: ClassVar[bool] = False
+
+    @abstractmethod
+    def forward(self, scores: Tensor, row_mask: Tensor, col_mask: Tensor) -> FineAssignment:
+        """Assign the rows of each patch pair to its columns.
+
+        Args:
+            scores: (P, m, n) matching scores (scaled dot products; cosine similarities for mutual top-k).
+            row_mask: (P, m) real rows.
+            col_mask: (P, n) real columns.
+        """
+
+    @abstractmethod
+    def loss(self, assignment: FineAssignment, gt_col: Tensor, gt_row: Tensor) -> Tensor:
+        """The training loss of this formulation.
+
+        Args:
+            assignment: this formulation's output.
+            gt_col: (P, m) long, each row's GT column in [0, n), n = unmatched.
+            gt_row: (P, n) long, each column's GT row in [0, m), m = unmatched.
+
+        Returns:
+            A scalar.
+        """
+
+
+# ----------------------------------------------------------------------------------------------------------
+# log-space building blocks
+
+
+def log1mexp(x: Tensor) -> Tensor:
+    """log(1 - exp(x)) for x < 0, accurate near 0 and for very negative x (Maechler's two branches)."""
+    return torch.where(x > -math.log(2.0), torch.log(-torch.expm1(x)), torch.log1p(-torch.exp(x)))
+
+
+def unmatched_log_mass(log_entries: Tensor, dim: int, eps: float = UNMATCHED_EPS) -> Tensor:
+    """log(max(1 - sum exp(log_entries), eps)) along ``dim``.
+
+    Args:
+        log_entries: (P, m, n) finite log entries (padding at :func:`large_negative`, never ``-inf``).
+        dim: 2 for each row's unmatched mass, 1 for each column's.
+        eps: floor of the unmatched mass.
+
+    Returns:
+        (P, m) or (P, n) log unmatched mass.
+    """
+    log_sum = torch.logsumexp(log_entries, dim=dim).clamp(max=math.log1p(-eps))
+    return log1mexp(log_sum)
+
+
+def log_sinkhorn(log_kernel: Tensor, log_mu: Tensor, log_nu: Tensor, iterations: int) -> Tensor:
+    """Balanced log-space Sinkhorn: scale exp(log_kernel) to row marginals mu and column marginals nu.
+
+    The last half-step normalises the columns, so column sums are exact and row sums converge.
+
+    Args:
+        log_kernel: (P, R, C) finite log kernel (padding at :func:`large_negative`).
+        log_mu: (P, R) log row marginals (padding at :func:`large_negative`).
+        log_nu: (P, C) log column marginals; sum mu = sum nu per patch pair.
+        iterations: number of (row, column) normalisation pairs.
+
+    Returns:
+        (P, R, C) log transport plan.
+    """
+    log_v = torch.zeros_like(log_nu)
+    log_u = torch.zeros_like(log_mu)
+    for _ in range(iterations):
+        log_u = log_mu - torch.logsumexp(log_kernel + log_v[:, None, :], dim=2)
+        log_v = log_nu - torch.logsumexp(log_kernel + log_u[:, :, None], dim=1)
+    return log_kernel + log_u[:, :, None] + log_v[:, None, :]
+
+
+def log_partial_sinkhorn(log_kernel: Tensor, iterations: int) -> Tensor:
+    """Partial transport: alternate KL projections onto {row sums <= 1} and {column sums <= 1}.
+
+    ``log_u = min(0, -logsumexp_row)``, ``log_v = min(0, -logsumexp_col)``: a row (column) is scaled down
+    only when its mass exceeds 1, so the absolute score level decides how much of a row is matched. The last
+    half-step projects the columns, so column sums are <= 1 exactly and row sums converge to <= 1.
+
+    Args:
+        log_kernel: (P, R, C) finite log kernel (padding at :func:`large_negative`).
+        iterations: number of (row, column) projection pairs.
+
+    Returns:
+        (P, R, C) log partial transport plan.
+    """
+    log_v = log_kernel.new_zeros(log_kernel.shape[0], log_kernel.shape[2])
+    log_u = log_kernel.new_zeros(log_kernel.shape[0], log_kernel.shape[1])
+    for _ in range(iterations):
+        log_u = (-torch.logsumexp(log_kernel + log_v[:, None, :], dim=2)).clamp(max=0.0)
+        log_v = (-torch.logsumexp(log_kernel + log_u[:, :, None], dim=1)).clamp(max=0.0)
+    return log_kernel + log_u[:, :, None] + log_v[:, None, :]
+
+
+def _safe_log(x: Tensor) -> Tensor:
+    """log(x) with x = 0 mapped to :func:`large_negative` instead of ``-inf``."""
+    return torch.where(x > 0, torch.log(x.clamp_min(torch.finfo(x.dtype).tiny)), large_negative(x.dtype))
+
+
+def _real_counts(row_mask: Tensor, col_mask: Tensor, dtype: torch.dtype) -> tuple[Tensor, Tensor]:
+    """(P,) numbers of real rows m' and real columns n'."""
+    return row_mask.sum(1).to(dtype), col_mask.sum(1).to(dtype)
+
+
+def _masked_kernel(scores: Tensor, row_mask: Tensor, col_mask: Tensor, temperature: float) -> Tensor:
+    """(P, m, n) scores / temperature on real entries, :func:`large_negative` on padding."""
+    entry = row_mask[:, :, None] & col_mask[:, None, :]
+    return torch.where(entry, scores / temperature, large_negative(scores.dtype))
+
+
+def _assemble(
+    inner: Tensor,
+    row_dust: Tensor,
+    col_dust: Tensor,
+    corner: Tensor,
+    row_mask: Tensor,
+    col_mask: Tensor,
+    has_dustbin: bool,
+    scores: Tensor,
+    weights: Tensor | None = None,
+) -> FineAssignment:
+    """Stack the inner block, dustbin column/row and corner into a :class:`FineAssignment`.
+
+    Args:
+        inner: (P, m, n) log assignment (values on padded entries are ignored).
+        row_dust: (P, m) log dustbin mass per row.
+        col_dust: (P, n) log dustbin mass per column.
+        corner: (P,) log dustbin-to-dustbin entry (ignored without a dustbin).
+        weights: (P, m, n) explicit weights; default exp(inner) on real entries.
+    """
+    num_pairs, num_rows, num_cols = inner.shape
+    full = torch.cat(
+        [torch.cat([inner, row_dust[:, :, None]], dim=2), torch.cat([col_dust, corner[:, None]], dim=1)[:, None]],
+        dim=1,
+    )
+    ones = row_mask.new_ones(num_pairs, 1)
+    row_ext = torch.cat([row_mask, ones], dim=1)
+    col_ext = torch.cat([col_mask, ones], dim=1)
+    valid = row_ext[:, :, None] & col_ext[:, None, :]
+    corner_valid = (row_mask.any(1) | col_mask.any(1)) & has_dustbin
+    valid[:, num_rows, num_cols] = corner_valid
+    entry = valid[:, :num_rows, :num_cols]
+    if weights is None:
+        weights = torch.where(entry, inner, large_negative(inner.dtype)).exp()
+    return FineAssignment(
+        log_assignment=full.masked_fill(~valid, float("-inf")),
+        weights=weights,
+        row_mask=row_mask,
+        col_mask=col_mask,
+        has_dustbin=has_dustbin,
+        scores=scores,
+    )
+
+
+def _assemble_without_dustbin(log_plan: Tensor, row_mask: Tensor, col_mask: Tensor, scores: Tensor) -> FineAssignment:
+    """A transport plan without dustbin: append each row's/column's unmatched mass as the dustbin."""
+    entry = row_mask[:, :, None] & col_mask[:, None, :]
+    log_plan = torch.where(entry, log_plan, large_negative(log_plan.dtype))
+    corner = log_plan.new_full(log_plan.shape[:1], float("-inf"))
+    return _assemble(
+        log_plan, unmatched_log_mass(log_plan, 2), unmatched_log_mass(log_plan, 1), corner,
+        row_mask, col_mask, False, scores,
+    )
+
+
+def _assemble_hard(
+    selected: Tensor, weights: Tensor, row_mask: Tensor, col_mask: Tensor, scores: Tensor
+) -> FineAssignment:
+    """A hard assignment: ``selected`` entries with their ``weights``; unmatched mass in linear space."""
+    tiny = torch.finfo(weights.dtype).tiny
+    inner = torch.where(selected, torch.log(weights.clamp_min(tiny)), float("-inf"))
+    row_dust = torch.log((1 - weights.sum(2)).clamp_min(UNMATCHED_EPS))
+    col_dust = torch.log((1 - weights.sum(1)).clamp_min(UNMATCHED_EPS))
+    corner = weights.new_full(weights.shape[:1], float("-inf"))
+    return _assemble(inner, row_dust, col_dust, corner, row_mask, col_mask, False, scores, weights=weights)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# losses
+
+
+def _check_ground_truth(gt_col: Tensor, gt_row: Tensor, row_mask: Tensor, col_mask: Tensor) -> None:
+    """Raise if a real row/column's GT is out of [0, n] / [0, m] or matched to a padded entry."""
+    num_rows, num_cols = row_mask.shape[1], col_mask.shape[1]
+    col_ext = torch.cat([col_mask, col_mask.new_ones(col_mask.shape[0], 1)], dim=1)
+    row_ext = torch.cat([row_mask, row_mask.new_ones(row_mask.shape[0], 1)], dim=1)
+    bad_row = (gt_col < 0) | (gt_col > num_cols) | ~col_ext.gather(1, gt_col.clamp(0, num_cols))
+    bad_col = (gt_row < 0) | (gt_row > num_rows) | ~row_ext.gather(1, gt_row.clamp(0, num_rows))
+    if bool((bad_row & row_mask).any()) or bool((bad_col & col_mask).any()):
+        raise ValueError(
+            "fine GT must give each real row a real column or n (unmatched) and each real column a real row "
+            f"or m (unmatched); got values outside that for m={num_rows}, n={num_cols}"
+        )
+
+
+def assignment_nll(
+    assignment: FineAssignment,
+    gt_col: Tensor,
+    gt_row: Tensor,
+    unmatched_rows: bool,
+    unmatched_cols: bool,
+) -> Tensor:
+    """Mean negative log-likelihood of the GT entries of ``log_assignment``.
+
+    Terms: every GT match (i, gt_col[i]) once; with ``unmatched_rows`` each GT-unmatched real row's last
+    column (dustbin / unmatched mass); with ``unmatched_cols`` each GT-unmatched real column's last row.
+    The sum is divided by the number of terms (0 when there is none).
+
+    Args:
+        assignment: a formulation's output, (P, m + 1, n + 1) log assignment.
+        gt_col: (P, m) long GT column per row, n = unmatched.
+        gt_row: (P, n) long GT row per column, m = unmatched.
+
+    Returns:
+        A scalar.
+    """
+    la = assignment.log_assignment
+    num_rows, num_cols = assignment.num_rows, assignment.num_cols
+    _check_ground_truth(gt_col, gt_row, assignment.row_mask, assignment.col_mask)
+    row_terms = la[:, :num_rows, :].gather(2, gt_col[:, :, None]).squeeze(2)  # (P, m)
+    use_row = assignment.row_mask & (gt_col < num_cols)
+    if unmatched_rows:
+        use_row = use_row | (assignment.row_mask & (gt_col == num_cols))
+    col_terms = la[:, :, :num_cols].gather(1, gt_row[:, None, :]).squeeze(1)  # (P, n)
+    use_col = assignment.col_mask & (gt_row == num_rows) & unmatched_cols
+    total = torch.where(use_row, row_terms, 0.0).sum() + torch.where(use_col, col_terms, 0.0).sum()
+    count = use_row.sum() + use_col.sum()
+    return -total / count.clamp_min(1)
+
+
+def fine_circle_loss(
+    cosine: Tensor,
+    positive: Tensor,
+    negative: Tensor,
+    positive_margin: float = 0.1,
+    negative_margin: float = 1.4,
+    positive_optimal: float = 0.1,
+    negative_optimal: float = 1.4,
+    log_scale: float = 24.0,
+) -> Tensor:
+    """Circle loss on the squared feature distance d = 2 - 2 cos of unit features, rows and columns.
+
+    Per anchor (a row or column with at least one positive and one negative):
+    ``softplus(lse_p(s a_p (d_p - m_p)) + lse_n(s a_n (m_n - d_n))) / s`` with the detached weights
+    ``a_p = max(d_p - o_p, 0)``, ``a_n = max(o_n - d_n, 0)``; the loss is the mean over row anchors and the
+    mean over column anchors, averaged.
+
+    Args:
+        cosine: (P, m, n) cosine similarities.
+        positive: (P, m, n) positive pairs.
+        negative: (P, m, n) negative pairs.
+
+    Returns:
+        A scalar (0 when there is no anchor).
+    """
+    dist = 2.0 - 2.0 * cosine
+    neg_large = large_negative(cosine.dtype)
+    pos_weight = (dist - positive_optimal).clamp_min(0.0).detach()
+    neg_weight = (negative_optimal - dist).clamp_min(0.0).detach()
+    pos_logit = torch.where(positive, log_scale * pos_weight * (dist - positive_margin), neg_large)
+    neg_logit = torch.where(negative, log_scale * neg_weight * (negative_margin - dist), neg_large)
+    sides = []
+    for dim in (2, 1):
+        anchor = positive.any(dim) & negative.any(dim)
+        per_anchor = F.softplus(torch.logsumexp(pos_logit, dim) + torch.logsumexp(neg_logit, dim)) / log_scale
+        sides.append(torch.where(anchor, per_anchor, 0.0).sum() / anchor.sum().clamp_min(1))
+    return (sides[0] + sides[1]) / 2
+
+
+# ----------------------------------------------------------------------------------------------------------
+# formulations
+
+
+class MutualTopK(FineFormulation):
+    """2D3D-MATR-style hard matching: mutual top-k on cosine similarity above a threshold.
+
+    Entry (i, j) is kept when j is among row i's top-k real columns, i among column j's top-k real rows and
+    cos(i, j) >= threshold (2D3D-MATR uses k = 2, threshold 0.75, strict >). Weights are that indicator
+    times the cosine (clamped to [0, 1]); the unmatched mass is 1 - the row (column) sum of weights.
+
+    Loss: 2D3D-MATR's fine circle loss (:func:`fine_circle_loss`, defaults of its config: margins 0.1 / 1.4,
+    optima 0.1 / 1.4, log scale 24) on d = 2 - 2 cos. Positives are the GT matches; negatives every other
+    real entry of the anchor's row or column. 2D3D-MATR draws its negatives by distance (> 0.1 m or > 12 px)
+    over sampled GT correspondences; the per-patch GT here has indices, not distances, so there is no
+    ignore band between positives and negatives.
+
+    Args:
+        k: mutual top-k.
+        threshold: minimal cosine similarity.
+        positive_margin, negative_margin, positive_optimal, negative_optimal, log_scale: circle loss.
+    """
+
+    def __init__(
+        self,
+        k: int = 1,
+        threshold: float = 0.75,
+        positive_margin: float = 0.1,
+        negative_margin: float = 1.4,
+        positive_optimal: float = 0.1,
+        negative_optimal: float = 1.4,
+        log_scale: float = 24.0,
+    ) -> None:
+        super().__init__()
+        if k < 1:
+            raise ValueError(f"k must be >= 1, got {k}")
+        self.k = k
+        self.threshold = threshold
+        self.positive_margin = positive_margin
+        self.negative_margin = negative_margin
+        self.positive_optimal = positive_optimal
+        self.negative_optimal = negative_optimal
+        self.log_scale = log_scale
+
+    def forward(self, scores: Tensor, row_mask: Tensor, col_mask: Tensor) -> FineAssignment:
+        entry = row_mask[:, :, None] & col_mask[:, None, :]
+        masked = torch.where(entry, scores, float("-inf")).detach()
+        row_top = torch.zeros_like(entry)
+        col_top = torch.zeros_like(entry)
+        if scores.shape[2] > 0:
+            row_top.scatter_(2, masked.topk(min(self.k, scores.shape[2]), dim=2).indices, True)
+        if scores.shape[1] > 0:
+            col_top.scatter_(1, masked.topk(min(self.k, scores.shape[1]), dim=1).indices, True)
+        selected = row_top & col_top & entry & (scores >= self.threshold)
+        weights = torch.where(selected, scores.clamp(0.0, 1.0), 0.0)
+        return _assemble_hard(selected, weights, row_mask, col_mask, scores)
+
+    def loss(self, assignment: FineAssignment, gt_col: Tensor, gt_row: Tensor) -> Tensor:
+        if assignment.scores is None:
+            raise ValueError("MutualTopK.loss needs the cosine similarities in assignment.scores")
+        _check_ground_truth(gt_col, gt_row, assignment.row_mask, assignment.col_mask)
+        entry = assignment.entry_mask
+        num_rows, num_cols = assignment.num_rows, assignment.num_cols
+        if entry.numel() == 0:
+            return assignment.scores.new_zeros(())
+        positive = torch.zeros_like(entry)
+        positive = positive.scatter(2, gt_col.clamp(max=num_cols - 1)[:, :, None], (gt_col < num_cols)[:, :, None])
+        from_cols = torch.zeros_like(entry).scatter(
+            1, gt_row.clamp(max=num_rows - 1)[:, None, :], (gt_row < num_rows)[:, None, :]
+        )
+        positive = (positive | from_cols) & entry
+        return fine_circle_loss(
+            assignment.scores, positive, entry & ~positive, self.positive_margin, self.negative_margin,
+            self.positive_optimal, self.negative_optimal, self.log_scale,
+        )
+
+
+class _SinkhornFormulation(FineFormulation):
+    """Shared arguments of the Sinkhorn formulations.
+
+    Args:
+        iterations: number of (row, column) normalisation pairs, unrolled for autograd.
+        temperature: fixed divisor of the scores. Not learned: the scores are already scaled dot products of
+            unnormalised features, whose norms the network can learn, so a learned temperature is redundant.
+    """
+
+    def __init__(self, iterations: int = 100, temperature: float = 1.0) -> None:
+        super().__init__()
+        if iterations < 1:
+            raise ValueError(f"iterations must be >= 1, got {iterations}")
+        if temperature <= 0:
+            raise ValueError(f"temperature must be > 0, got {temperature}")
+        self.iterations = iterations
+        self.temperature = temperature
+
+    def extra_repr(self) -> str:
+        return f"iterations={self.iterations}, temperature={self.temperature:g}"
+
+
+class StrictDS(_SinkhornFormulation):
+    """Strict doubly stochastic: balanced log-space Sinkhorn on the real m' x n' block, no dustbin.
+
+    Marginals: every entry of the smaller side sums to 1, every entry of the larger side to
+    min(m', n') / max(m', n') (rows min/m', columns min/n'); for m' = n' the block is doubly stochastic.
+    This is the uniform-marginal transport plan scaled by min(m', n'): the same plan as the standard
+    rectangular normalisation (marginals 1/m', 1/n'), in units where each element of the smaller side is one
+    unit of mass, so entries read as match probabilities in [0, 1].
+
+    Loss: mean NLL of the GT matched entries (rows with a GT column < n). On a rectangular block an entry
+    of a larger-side element is at most min/max, so the loss is bounded below by -log(min/max), not 0.
+    """
+
+    def forward(self, scores: Tensor, row_mask: Tensor, col_mask: Tensor) -> FineAssignment:
+        log_kernel = _masked_kernel(scores, row_mask, col_mask, self.temperature)
+        num_rows, num_cols = _real_counts(row_mask, col_mask, scores.dtype)
+        mass = torch.minimum(num_rows, num_cols)
+        neg = large_negative(scores.dtype)
+        log_mu = torch.where(row_mask, _safe_log(mass / num_rows.clamp_min(1))[:, None], neg)
+        log_nu = torch.where(col_mask, _safe_log(mass / num_cols.clamp_min(1))[:, None], neg)
+        log_plan = log_sinkhorn(log_kernel, log_mu, log_nu, self.iterations)
+        return _assemble_without_dustbin(log_plan, row_mask, col_mask, scores)
+
+    def loss(self, assignment: FineAssignment, gt_col: Tensor, gt_row: Tensor) -> Tensor:
+        return assignment_nll(assignment, gt_col, gt_row, unmatched_rows=False, unmatched_cols=False)
+
+
+class PartialDS(_SinkhornFormulation):
+    """Partial doubly stochastic: row and column sums <= 1, no dustbin (:func:`log_partial_sinkhorn`).
+
+    Loss: mean NLL over the GT matched entries and, for each GT-unmatched real row, the NLL of its unmatched
+    mass log(1 - row sum) (floored at ``UNMATCHED_EPS``, so each such term is at most -log(eps)).
+    """
+
+    def forward(self, scores: Tensor, row_mask: Tensor, col_mask: Tensor) -> FineAssignment:
+        log_kernel = _masked_kernel(scores, row_mask, col_mask, self.temperature)
+        log_plan = log_partial_sinkhorn(log_kernel, self.iterations)
+        return _assemble_without_dustbin(log_plan, row_mask, col_mask, scores)
+
+    def loss(self, assignment: FineAssignment, gt_col: Tensor, gt_row: Tensor) -> Tensor:
+        return assignment_nll(assignment, gt_col, gt_row, unmatched_rows=True, unmatched_cols=False)
+
+
+class PartialDSDustbin(_SinkhornFormulation):
+    """SuperGlue-style optimal transport with a learnable dustbin score alpha for the extra row and column.
+
+    Log-space Sinkhorn on the (m' + 1) x (n' + 1) matrix [[S, alpha], [alpha, alpha]] with marginals
+    1 per real row, n' for the dustbin row, 1 per real column, m' for the dustbin column, all divided by
+    m' + n' inside the iterations and multiplied back afterwards, so each real row (inner + dustbin) and each
+    real column sums to 1.
+
+    Loss: SuperGlue's NLL, the mean over GT matches, GT-unmatched rows (their dustbin column entry) and
+    GT-unmatched columns (their dustbin row entry).
+
+    Args:
+        iterations: number of Sinkhorn iterations.
+        init_alpha: initial dustbin score.
+        temperature: fixed divisor of the scores (alpha is not divided).
+    """
+
+    has_dustbin: ClassVar[bool] = True
+
+    def __init__(self, iterations: int = 100, init_alpha: float = 1.0, temperature: float = 1.0) -> None:
+        super().__init__(iterations, temperature)
+        self.alpha = nn.Parameter(torch.tensor(float(init_alpha)))
+
+    def forward(self, scores: Tensor, row_mask: Tensor, col_mask: Tensor) -> FineAssignment:
+        num_pairs, m, n = scores.shape
+        neg = large_negative(scores.dtype)
+        alpha = self.alpha.to(scores.dtype)
+        num_rows, num_cols = _real_counts(row_mask, col_mask, scores.dtype)
+        inner = _masked_kernel(scores, row_mask, col_mask, self.temperature)
+        dust_col = torch.where(row_mask, alpha, neg)  # (P, m)
+        dust_row = torch.where(col_mask, alpha, neg)  # (P, n)
+        corner = torch.where(num_rows + num_cols > 0, alpha, neg)  # (P,)
+        log_kernel = torch.cat(
+            [torch.cat([inner, dust_col[:, :, None]], dim=2), torch.cat([dust_row, corner[:, None]], dim=1)[:, None]],
+            dim=1,
+        )
+        norm = -torch.log((num_rows + num_cols).clamp_min(1))  # (P,)
+        log_mu = torch.cat([torch.where(row_mask, norm[:, None], neg), (_safe_log(num_cols) + norm)[:, None]], 1)
+        log_nu = torch.cat([torch.where(col_mask, norm[:, None], neg), (_safe_log(num_rows) + norm)[:, None]], 1)
+        log_plan = log_sinkhorn(log_kernel, log_mu, log_nu, self.iterations) - norm[:, None, None]
+        return _assemble(
+            log_plan[:, :m, :n], log_plan[:, :m, n], log_plan[:, m, :n], log_plan[:, m, n],
+            row_mask, col_mask, True, scores,
+        )
+
+    def loss(self, assignment: FineAssignment, gt_col: Tensor, gt_row: Tensor) -> Tensor:
+        return assignment_nll(assignment, gt_col, gt_row, unmatched_rows=True, unmatched_cols=True)
+
+    def extra_repr(self) -> str:
+        return f"{super().extra_repr()}, alpha={float(self.alpha):.3g}"
+
+
+class RandomAssignment(FineFormulation):
+    """Chance at the fine level: each real row takes one uniformly random real column, weight 1.
+
+    The draws come from a CPU generator seeded with ``seed + call index``, so a run is reproducible.
+    Loss: 0 (nothing to learn).
+    """
+
+    def __init__(self, seed: int = 0) -> None:
+        super().__init__()
+        self.seed = seed
+        self._calls = 0
+
+    def forward(self, scores: Tensor, row_mask: Tensor, col_mask: Tensor) -> FineAssignment:
+        generator = torch.Generator().manual_seed(self.seed + self._calls)
+        self._calls += 1
+        entry = row_mask[:, :, None] & col_mask[:, None, :]
+        noise = torch.rand(scores.shape, generator=generator, dtype=scores.dtype).to(scores.device)
+        selected = torch.zeros_like(entry)
+        if scores.shape[2] > 0:
+            selected.scatter_(2, torch.where(entry, noise, -1.0).argmax(2, keepdim=True), True)
+        selected &= entry
+        return _assemble_hard(selected, selected.to(scores.dtype), row_mask, col_mask, scores)
+
+    def loss(self, assignment: FineAssignment, gt_col: Tensor, gt_row: Tensor) -> Tensor:
+        return assignment.weights.new_zeros(())
+
+
+# ----------------------------------------------------------------------------------------------------------
+# readers shared by every formulation
+
+
+def extract_matches(assignment: FineAssignment, threshold: float) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """The one extraction rule: each real row's best real column, kept when its weight is high enough.
+
+    A row's best entry (largest inner ``log_assignment``) is kept when it is a real entry, its weight is
+    > 0 and >= ``threshold`` and, with a dustbin, it beats the row's dustbin mass.
+
+    Args:
+        assignment: a formulation's output.
+        threshold: minimal weight.
+
+    Returns:
+        row: (K,) row index in its patch pair.
+        col: (K,) column index in its patch pair.
+        patch: (K,) patch pair index.
+        weight: (K,) the match weight (differentiable).
+
+    Example:
+        >>> scores = torch.tensor([[[5.0, 0.0], [0.0, 0.0]]])
+        >>> out = PartialDSDustbin(iterations=20)(scores, torch.ones(1, 2, dtype=torch.bool),
+        ...                                      torch.ones(1, 2, dtype=torch.bool))
+        >>> row, col, patch, weight = extract_matches(out, 0.5)
+        >>> row.tolist(), col.tolist()
+        ([0], [0])
+    """
+    num_rows, num_cols = assignment.num_rows, assignment.num_cols
+    la = assignment.log_assignment
+    if num_cols == 0:
+        empty = assignment.row_mask.new_zeros(0, dtype=torch.long)
+        return empty, empty, empty, assignment.weights.new_zeros(0)
+    best_log, best_col = la[:, :num_rows, :num_cols].max(dim=2)  # (P, m)
+    weight = assignment.weights.gather(2, best_col[:, :, None]).squeeze(2)  # (P, m)
+    keep = assignment.row_mask & assignment.col_mask.gather(1, best_col) & (weight > 0) & (weight >= threshold)
+    if assignment.has_dustbin:
+        keep = keep & (best_log > la[:, :num_rows, num_cols])
+    patch, row = keep.nonzero(as_tuple=True)
+    return row, best_col[patch, row], patch, weight[patch, row]
+
+
+def topk_candidates(assignment: FineAssignment, scores: Tensor, k: int) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Each row's k best columns (by the inner ``log_assignment``) for the next stage.
+
+    When a row has fewer than k real columns the rest are padding: index 0, logit ``-inf``, weight 0; a
+    candidate is real iff its logit is finite (padded rows have only ``-inf`` logits). Real entries that a
+    hard formulation did not select tie at the bottom of the ranking.
+
+    Args:
+        assignment: a formulation's output.
+        scores: (P, m, n) the formulation's input scores (the logits handed on).
+        k: candidates per row.
+
+    Returns:
+        index: (P, m, k) long candidate columns, best first.
+        logits: (P, m, k) their scores.
+        weights: (P, m, k) their weights.
+        dustbin: (P, m) each row's dustbin (unmatched) mass in [0, 1], 0 on padded rows.
+    """
+    if k < 1:
+        raise ValueError(f"k must be >= 1, got {k}")
+    num_pairs, num_rows, num_cols = scores.shape
+    entry = assignment.entry_mask
+    dustbin = assignment.row_dustbin.exp()
+    inner = assignment.log_assignment[:, :num_rows, :num_cols]
+    neg = large_negative(scores.dtype)
+    # real entries rank above padding even where a hard formulation gave them log 0 = -inf
+    key = torch.where(entry, inner.clamp_min(neg / 2), neg).detach()
+    take = min(k, num_cols)
+    index = key.topk(take, dim=2).indices if take > 0 else key.new_zeros(num_pairs, num_rows, 0, dtype=torch.long)
+    real = entry.gather(2, index)
+    logits = torch.where(real, scores.gather(2, index), float("-inf"))
+    weights = torch.where(real, assignment.weights.gather(2, index), 0.0)
+    if take < k:
+        pad = k - take
+        index = F.pad(index, (0, pad))
+        logits = F.pad(logits, (0, pad), value=float("-inf"))
+        weights = F.pad(weights, (0, pad))
+    return index, logits, weights, dustbin

@@ -1,0 +1,161 @@
+"""``train`` and ``evaluate``: build everything from a composed config and run it.
+
+Both write into the run folder (``paths.run_dir``): ``config.yaml``, ``metrics.json`` / ``metrics.md``
+(the test split), ``checkpoints/last.ckpt`` when training, and the logger's files.
+"""
+
+from __future__ import annotations
+
+import logging
+import warnings
+from pathlib import Path
+from typing import Any
+
+import lightning as L
+import torch
+from hydra.utils import instantiate
+from omegaconf import DictConfig, OmegaConf
+
+from dmm_align.metrics.callback import RegistrationMetricsCallback
+from dmm_align.models.module import CONFIG_KEY, RegistrationModule
+
+__all__ = ["train", "evaluate", "build_model", "load_model_from_checkpoint"]
+
+log = logging.getLogger(__name__)
+
+# Lightning notes that do not apply: batches are typed objects moved by the module's own hook, and
+# lightning 2.6 calls a torch pytree API that torch 2.13 deprecates.
+warnings.filterwarnings("ignore", message=".*overridden `transfer_batch_to_device`.*")
+warnings.filterwarnings("ignore", message=".*LeafSpec.*", category=FutureWarning)
+
+
+def _run_dir(cfg: DictConfig) -> Path:
+    path = Path(cfg.paths.run_dir)
+    path.mkdir(parents=True, exist_ok=True)
+    return path
+
+
+def _save_config(cfg: DictConfig, run_dir: Path) -> None:
+    (run_dir / "config.yaml").write_text(OmegaConf.to_yaml(cfg, resolve=True))
+
+
+def build_model(cfg: DictConfig) -> RegistrationModule:
+    """Instantiates the model preset and stores the resolved run config in it (for checkpoints)."""
+    model = instantiate(cfg.model, _convert_="partial")
+    model.run_config = OmegaConf.to_container(cfg, resolve=True)
+    return model
+
+
+def load_model_from_checkpoint(path: str | Path) -> RegistrationModule:
+    """Rebuilds a model from a checkpoint alone: its stored config, then its weights."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: checkpoint not found")
+    checkpoint = torch.load(path, map_location="cpu", weights_only=False)
+    if CONFIG_KEY not in checkpoint:
+        raise KeyError(f"{path}: checkpoint carries no dmm-align config (key {CONFIG_KEY!r}); was it written by dmm-align?")
+    stored = OmegaConf.create(checkpoint[CONFIG_KEY])
+    model = instantiate(stored.model, _convert_="partial")
+    model.load_state_dict(checkpoint["state_dict"])
+    model.run_config = checkpoint[CONFIG_KEY]
+    return model
+
+
+def _loggers(cfg: DictConfig) -> list[Any]:
+    if not cfg.get("logger"):
+        return []
+    return [instantiate(conf) for conf in cfg.logger.values() if conf is not None and "_target_" in conf]
+
+
+def _callbacks(cfg: DictConfig, training: bool) -> list[L.Callback]:
+    callbacks = []
+    for name, conf in (cfg.get("callbacks") or {}).items():
+        if conf is None or "_target_" not in conf:
+            continue
+        if name == "checkpoint" and not training:
+            continue
+        callbacks.append(instantiate(conf))
+    return callbacks
+
+
+def _metrics_callback(callbacks: list[L.Callback]) -> RegistrationMetricsCallback:
+    for callback in callbacks:
+        if isinstance(callback, RegistrationMetricsCallback):
+            return callback
+    raise KeyError("callbacks.metrics (RegistrationMetricsCallback) is required to evaluate")
+
+
+def _trainer(cfg: DictConfig, callbacks: list[L.Callback], loggers: list[Any], run_dir: Path) -> L.Trainer:
+    return instantiate(
+        cfg.trainer, callbacks=callbacks, logger=loggers or False, default_root_dir=str(run_dir), _convert_="partial"
+    )
+
+
+def _finish_loggers(loggers: list[Any]) -> None:
+    for logger in loggers:
+        experiment_finish = getattr(getattr(logger, "_experiment", None), "finish", None)
+        if experiment_finish is not None:
+            experiment_finish()
+
+
+def _set_test_iterations(model: RegistrationModule, iterations: int | None) -> None:
+    if iterations is not None and hasattr(model.pose_solver, "iterations"):
+        model.pose_solver.iterations = int(iterations)
+
+
+def train(cfg: DictConfig) -> dict[str, Any]:
+    """Fits the model, resuming from ``ckpt_path`` or the run folder's ``last.ckpt``, then tests it.
+
+    Returns:
+        The test summary (or the last validation summary when ``test_after_fit`` is false).
+    """
+    L.seed_everything(cfg.seed, workers=True)
+    run_dir = _run_dir(cfg)
+    _save_config(cfg, run_dir)
+    datamodule = instantiate(cfg.data, _convert_="partial")
+    model = build_model(cfg)
+    if not model.is_trainable:
+        raise ValueError(f"model {model.preset_name!r} has no trainable parameters; evaluate it with `dmm-align eval`")
+    callbacks = _callbacks(cfg, training=True)
+    metrics = _metrics_callback(callbacks)
+    loggers = _loggers(cfg)
+    resume = cfg.get("ckpt_path")
+    last = run_dir / "checkpoints" / "last.ckpt"
+    if resume is None and last.is_file():
+        resume = str(last)
+        log.info("resuming from %s", last)
+    try:
+        trainer = _trainer(cfg, callbacks, loggers, run_dir)
+        trainer.fit(model, datamodule=datamodule, ckpt_path=resume)
+        if not cfg.get("test_after_fit", True):
+            return metrics.summaries.get("val", {})
+        _set_test_iterations(model, cfg.get("test_ransac_iterations"))
+        trainer.test(model, datamodule=datamodule, verbose=False)
+        return metrics.summaries["test"]
+    finally:
+        _finish_loggers(loggers)
+
+
+def evaluate(cfg: DictConfig) -> dict[str, Any]:
+    """Tests a preset or a checkpoint on ``cfg.split`` and writes metrics.json into the run folder."""
+    L.seed_everything(cfg.seed, workers=True)
+    run_dir = _run_dir(cfg)
+    _save_config(cfg, run_dir)
+    datamodule = instantiate(cfg.data, _convert_="partial")
+    model = load_model_from_checkpoint(cfg.ckpt_path) if cfg.get("ckpt_path") else build_model(cfg)
+    _set_test_iterations(model, cfg.get("test_ransac_iterations"))
+    callbacks = _callbacks(cfg, training=False)
+    metrics = _metrics_callback(callbacks)
+    loggers = _loggers(cfg)
+    try:
+        trainer = _trainer(cfg, callbacks, loggers, run_dir)
+        split = cfg.get("split", "test")
+        if split == "test":
+            trainer.test(model, datamodule=datamodule, verbose=False)
+            return metrics.summaries["test"]
+        if split == "val":
+            trainer.validate(model, datamodule=datamodule, verbose=False)
+            return metrics.summaries["val"]
+        raise ValueError(f"split must be 'test' or 'val', got {split!r}")
+    finally:
+        _finish_loggers(loggers)
