@@ -26,4 +26,5 @@ hydra:
     dir: ${paths.output_dir}/${task_name}-multirun/${now:%Y-%m-%d_%H-%M-%S}
     subdir: ${hydra.job.num}
   job:
+    name: eval
     chdir: false

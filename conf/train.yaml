@@ -28,4 +28,5 @@ hydra:
     dir: ${paths.output_dir}/${task_name}-multirun/${now:%Y-%m-%d_%H-%M-%S}
     subdir: ${hydra.job.num}
   job:
+    name: train
     chdir: false

@@ -1,7 +1,8 @@
 """``train`` and ``evaluate``: build everything from a composed config and run it.
 
 Both write into the run folder (``paths.run_dir``): ``config.yaml``, ``metrics.json`` / ``metrics.md``
-(the test split), ``checkpoints/last.ckpt`` when training, and the logger's files.
+(the test split), and when training ``metrics_val.json`` (the last validation) and
+``checkpoints/last.ckpt``, plus the logger's files.
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 
 from dmm_align.metrics.callback import RegistrationMetricsCallback
+from dmm_align.metrics.report import write_metrics_json
 from dmm_align.models.module import CONFIG_KEY, RegistrationModule
 
 __all__ = ["train", "evaluate", "build_model", "load_model_from_checkpoint"]
@@ -27,6 +29,8 @@ log = logging.getLogger(__name__)
 # lightning 2.6 calls a torch pytree API that torch 2.13 deprecates.
 warnings.filterwarnings("ignore", message=".*overridden `transfer_batch_to_device`.*")
 warnings.filterwarnings("ignore", message=".*LeafSpec.*", category=FutureWarning)
+# A run resumed from a mid-epoch checkpoint restarts that epoch's shuffled order: harmless for i.i.d. pairs.
+warnings.filterwarnings("ignore", message=".*resuming from a checkpoint that ended before the epoch ended.*")
 
 
 def _run_dir(cfg: DictConfig) -> Path:
@@ -127,6 +131,11 @@ def train(cfg: DictConfig) -> dict[str, Any]:
     try:
         trainer = _trainer(cfg, callbacks, loggers, run_dir)
         trainer.fit(model, datamodule=datamodule, ckpt_path=resume)
+        if model.last_validated_step != trainer.global_step:
+            # a run that stops on max_steps mid-epoch has not validated its final weights yet
+            trainer.validate(model, datamodule=datamodule, verbose=False)
+        if "val" in metrics.summaries:
+            write_metrics_json(run_dir / "metrics_val.json", metrics.summaries["val"], split="val")
         if not cfg.get("test_after_fit", True):
             return metrics.summaries.get("val", {})
         _set_test_iterations(model, cfg.get("test_ransac_iterations"))

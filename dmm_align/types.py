@@ -217,6 +217,7 @@ class StepOutput:
         matching: the matcher's output (correspondences, patch pairs, loss terms).
         pose: the pose used for evaluation (PnP-RANSAC on the final correspondences at test time).
         loss: the weighted total loss (None when nothing is trainable).
+        loss_terms: the unweighted named terms behind ``loss``.
         extra_poses: further poses to report (e.g. the hinge's differentiable pose), by source name.
     """
 
@@ -224,4 +225,5 @@ class StepOutput:
     matching: MatchingOutput
     pose: PoseEstimate
     loss: Tensor | None = None
+    loss_terms: dict[str, Tensor] = field(default_factory=dict)
     extra_poses: dict[str, PoseEstimate] = field(default_factory=dict)

@@ -26,3 +26,16 @@ def shared_sample() -> Path:
     if not (SHARED_SAMPLE / "frame-000000.pose.txt").is_file():
         pytest.skip(f"real sample not found at {SHARED_SAMPLE} (../shared/data/7scenes-redkitchen)")
     return SHARED_SAMPLE
+
+
+def run_task(task: str, overrides: list[str], run_dir: Path) -> dict:
+    """Composes the real config and runs ``train`` or ``eval`` in-process (no logger, no progress bars)."""
+    from dmm_align.config import compose
+    from dmm_align.tasks import evaluate, train
+
+    cfg = compose(
+        "train" if task == "train" else "eval",
+        ["logger=none", f"paths.run_dir={run_dir}", "trainer.enable_progress_bar=false", "data.progress=false",
+         *overrides],
+    )
+    return train(cfg) if task == "train" else evaluate(cfg)

@@ -10,3 +10,5 @@ checkpoint:
   dirpath: ${paths.run_dir}/checkpoints
   save_last: true
   save_top_k: 0
+  # also mid-epoch, so a killed run loses at most this many steps
+  every_n_train_steps: 100

@@ -8,3 +8,7 @@ name: synthetic
 reader:
   _target_: dmm_align.data.datasets.SyntheticRooms
   generator: {}
+# 60 frames per room: shorter fragments and denser queries than 7-Scenes give enough pairs to train on
+pairs:
+  fragment_frames: 15
+  query_stride: 2

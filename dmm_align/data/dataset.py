@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -102,6 +103,11 @@ class PairDataset(Dataset):
 
     def __len__(self) -> int:
         return len(self.records)
+
+    def points_iter(self, limit: int | None = None) -> Iterator[np.ndarray]:
+        """The (capped) clouds of the first ``limit`` pairs, without loading images (for calibration)."""
+        for index, record in enumerate(self.records[:limit]):
+            yield cap_points(load_cloud(record.cloud_file), self.point_cap, np.random.default_rng([self.seed, index]))
 
     def _image(self, record: PairRecord) -> tuple[np.ndarray, tuple[int, int]]:
         image = read_gray(record.image_file) if self.grayscale else read_color(record.image_file)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Callable
 from typing import Any
 
@@ -16,6 +17,8 @@ __all__ = ["RegistrationModule"]
 
 CONFIG_KEY = "dmm_align_config"
 
+log = logging.getLogger(__name__)
+
 
 class RegistrationModule(L.LightningModule):
     """Features -> matching -> refinement -> hinge -> pose, with the teacher's losses at training time.
@@ -27,6 +30,8 @@ class RegistrationModule(L.LightningModule):
         optimizer: a partial of a torch optimizer (``_partial_: true`` in the config).
         scheduler: a partial of a torch LR scheduler, stepped per epoch.
         val_ransac_iterations: RANSAC iterations during validation (None: the solver's own).
+        calibrate_neighbors: before training from scratch, set the point backbone's neighbour caps from the
+            training clouds (as the reference does), when the backbone supports it.
         name: the preset name, for logs and tables.
     """
 
@@ -43,6 +48,7 @@ class RegistrationModule(L.LightningModule):
         optimizer: Callable[..., torch.optim.Optimizer] | None = None,
         scheduler: Callable[..., Any] | None = None,
         val_ransac_iterations: int | None = None,
+        calibrate_neighbors: bool = True,
         name: str = "model",
     ) -> None:
         super().__init__()
@@ -57,8 +63,10 @@ class RegistrationModule(L.LightningModule):
         self.optimizer_factory = optimizer
         self.scheduler_factory = scheduler
         self.val_ransac_iterations = val_ransac_iterations
+        self.calibrate_neighbors = calibrate_neighbors
         self.preset_name = name
         self.run_config: dict[str, Any] | None = None
+        self.last_validated_step = -1
 
     @property
     def is_trainable(self) -> bool:
@@ -89,15 +97,18 @@ class RegistrationModule(L.LightningModule):
         if stage == "train":
             terms.update(self.distillation(batch, img_feats, hinge))
         loss = self.weighted_loss(terms)
-        for name, value in terms.items():
-            self.log(f"{stage}/{name}", value.detach(), batch_size=batch.batch_size)
-        if loss is not None:
-            self.log(f"{stage}/loss", loss.detach(), batch_size=batch.batch_size, prog_bar=True)
         if stage == "train":
-            return StepOutput(batch, matching, _no_pose(batch), loss)
+            return StepOutput(batch, matching, _no_pose(batch), loss, terms)
         pose = self._solve_pose(hinge.correspondences, batch, stage)
         extra = {hinge.pose.source: hinge.pose} if hinge.pose is not None else {}
-        return StepOutput(batch, matching, pose, loss, extra)
+        return StepOutput(batch, matching, pose, loss, terms, extra)
+
+    def _log_losses(self, output: StepOutput, stage: str) -> None:
+        size = output.batch.batch_size
+        for name, value in output.loss_terms.items():
+            self.log(f"{stage}/{name}", value.detach(), batch_size=size)
+        if output.loss is not None:
+            self.log(f"{stage}/loss", output.loss.detach(), batch_size=size, prog_bar=stage == "train")
 
     def forward(self, batch: PairBatch) -> StepOutput:
         return self.model_step(batch, "test")
@@ -106,13 +117,18 @@ class RegistrationModule(L.LightningModule):
         output = self.model_step(batch, "train")
         if output.loss is None:
             raise RuntimeError(f"model {self.preset_name!r} emits no loss terms: nothing to train")
+        self._log_losses(output, "train")
         return output.loss
 
     def validation_step(self, batch: PairBatch, batch_idx: int) -> StepOutput:
-        return self.model_step(batch, "val")
+        output = self.model_step(batch, "val")
+        self._log_losses(output, "val")
+        return output
 
     def test_step(self, batch: PairBatch, batch_idx: int) -> StepOutput:
-        return self.model_step(batch, "test")
+        output = self.model_step(batch, "test")
+        self._log_losses(output, "test")
+        return output
 
     def transfer_batch_to_device(self, batch: PairBatch, device: torch.device, dataloader_idx: int) -> PairBatch:
         return batch.to(device)
@@ -124,6 +140,18 @@ class RegistrationModule(L.LightningModule):
         if self.scheduler_factory is None:
             return optimizer
         return {"optimizer": optimizer, "lr_scheduler": {"scheduler": self.scheduler_factory(optimizer=optimizer), "interval": "epoch"}}
+
+    def on_validation_epoch_end(self) -> None:
+        if not self.trainer.sanity_checking:
+            self.last_validated_step = self.global_step
+
+    def on_fit_start(self) -> None:
+        calibrate = getattr(self.point_backbone, "calibrate", None)
+        if not (self.calibrate_neighbors and calibrate is not None and self.global_step == 0):
+            return
+        dataset = self.trainer.datamodule.dataset("train")
+        limits = calibrate(dataset.points_iter(limit=200))
+        log.info("point backbone neighbour caps calibrated on the training clouds: %s", limits)
 
     def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         if self.run_config is not None:

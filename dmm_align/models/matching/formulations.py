@@ -46,6 +46,7 @@ __all__ = [
     "log_sinkhorn",
     "log_partial_sinkhorn",
     "unmatched_log_mass",
+    "log1mexp",
     "assignment_nll",
     "fine_circle_loss",
     "large_negative",
@@ -108,7 +109,7 @@ class FineAssignment:
 
 
 class FineFormulation(nn.Module, ABC):
-    """One option of the fine formulation: scores of each patch pair -> :class:`FineAssignment`, + its loss."""
+    """A fine formulation: scores of each patch pair -> :class:`FineAssignment`, and its loss."""
 
     has_dustbin: ClassVar[bool] = False
 
@@ -220,6 +221,12 @@ def _masked_kernel(scores: Tensor, row_mask: Tensor, col_mask: Tensor, temperatu
     return torch.where(entry, scores / temperature, large_negative(scores.dtype))
 
 
+def _with_dustbin(inner: Tensor, dust_col: Tensor, dust_row: Tensor, corner: Tensor) -> Tensor:
+    """(P, m + 1, n + 1) from the (P, m, n) block, (P, m) last column, (P, n) last row and (P,) corner."""
+    bottom = torch.cat([dust_row, corner[:, None]], dim=1)[:, None]
+    return torch.cat([torch.cat([inner, dust_col[:, :, None]], dim=2), bottom], dim=1)
+
+
 def _assemble(
     inner: Tensor,
     row_dust: Tensor,
@@ -241,10 +248,7 @@ def _assemble(
         weights: (P, m, n) explicit weights; default exp(inner) on real entries.
     """
     num_pairs, num_rows, num_cols = inner.shape
-    full = torch.cat(
-        [torch.cat([inner, row_dust[:, :, None]], dim=2), torch.cat([col_dust, corner[:, None]], dim=1)[:, None]],
-        dim=1,
-    )
+    full = _with_dustbin(inner, row_dust, col_dust, corner)
     ones = row_mask.new_ones(num_pairs, 1)
     row_ext = torch.cat([row_mask, ones], dim=1)
     col_ext = torch.cat([col_mask, ones], dim=1)
@@ -264,7 +268,9 @@ def _assemble(
     )
 
 
-def _assemble_without_dustbin(log_plan: Tensor, row_mask: Tensor, col_mask: Tensor, scores: Tensor) -> FineAssignment:
+def _assemble_without_dustbin(
+    log_plan: Tensor, row_mask: Tensor, col_mask: Tensor, scores: Tensor
+) -> FineAssignment:
     """A transport plan without dustbin: append each row's/column's unmatched mass as the dustbin."""
     entry = row_mask[:, :, None] & col_mask[:, None, :]
     log_plan = torch.where(entry, log_plan, large_negative(log_plan.dtype))
@@ -444,12 +450,13 @@ class MutualTopK(FineFormulation):
         num_rows, num_cols = assignment.num_rows, assignment.num_cols
         if entry.numel() == 0:
             return assignment.scores.new_zeros(())
-        positive = torch.zeros_like(entry)
-        positive = positive.scatter(2, gt_col.clamp(max=num_cols - 1)[:, :, None], (gt_col < num_cols)[:, :, None])
+        from_rows = torch.zeros_like(entry).scatter(
+            2, gt_col.clamp(max=num_cols - 1)[:, :, None], (gt_col < num_cols)[:, :, None]
+        )
         from_cols = torch.zeros_like(entry).scatter(
             1, gt_row.clamp(max=num_rows - 1)[:, None, :], (gt_row < num_rows)[:, None, :]
         )
-        positive = (positive | from_cols) & entry
+        positive = (from_rows | from_cols) & entry
         return fine_circle_loss(
             assignment.scores, positive, entry & ~positive, self.positive_margin, self.negative_margin,
             self.positive_optimal, self.negative_optimal, self.log_scale,
@@ -510,6 +517,11 @@ class PartialDS(_SinkhornFormulation):
 
     Loss: mean NLL over the GT matched entries and, for each GT-unmatched real row, the NLL of its unmatched
     mass log(1 - row sum) (floored at ``UNMATCHED_EPS``, so each such term is at most -log(eps)).
+
+    Known limit of this formulation: while a row's unscaled mass exceeds 1 its constraint is active and its
+    sum is held at 1 whatever its scores, so its unmatched-mass term has no gradient toward lowering the
+    whole row: it leaves that regime only through column competition, and in training some GT-unmatched
+    rows stay (partly) matched. The dustbin formulation has no such dead zone.
     """
 
     def forward(self, scores: Tensor, row_mask: Tensor, col_mask: Tensor) -> FineAssignment:
@@ -545,7 +557,7 @@ class PartialDSDustbin(_SinkhornFormulation):
         self.alpha = nn.Parameter(torch.tensor(float(init_alpha)))
 
     def forward(self, scores: Tensor, row_mask: Tensor, col_mask: Tensor) -> FineAssignment:
-        num_pairs, m, n = scores.shape
+        m, n = scores.shape[1:]
         neg = large_negative(scores.dtype)
         alpha = self.alpha.to(scores.dtype)
         num_rows, num_cols = _real_counts(row_mask, col_mask, scores.dtype)
@@ -553,13 +565,13 @@ class PartialDSDustbin(_SinkhornFormulation):
         dust_col = torch.where(row_mask, alpha, neg)  # (P, m)
         dust_row = torch.where(col_mask, alpha, neg)  # (P, n)
         corner = torch.where(num_rows + num_cols > 0, alpha, neg)  # (P,)
-        log_kernel = torch.cat(
-            [torch.cat([inner, dust_col[:, :, None]], dim=2), torch.cat([dust_row, corner[:, None]], dim=1)[:, None]],
-            dim=1,
-        )
+        log_kernel = _with_dustbin(inner, dust_col, dust_row, corner)
         norm = -torch.log((num_rows + num_cols).clamp_min(1))  # (P,)
-        log_mu = torch.cat([torch.where(row_mask, norm[:, None], neg), (_safe_log(num_cols) + norm)[:, None]], 1)
-        log_nu = torch.cat([torch.where(col_mask, norm[:, None], neg), (_safe_log(num_rows) + norm)[:, None]], 1)
+        # real rows / columns 1 each, dustbin row n', dustbin column m', all / (m' + n')
+        real_mu = torch.where(row_mask, norm[:, None], neg)
+        real_nu = torch.where(col_mask, norm[:, None], neg)
+        log_mu = torch.cat([real_mu, (_safe_log(num_cols) + norm)[:, None]], dim=1)
+        log_nu = torch.cat([real_nu, (_safe_log(num_rows) + norm)[:, None]], dim=1)
         log_plan = log_sinkhorn(log_kernel, log_mu, log_nu, self.iterations) - norm[:, None, None]
         return _assemble(
             log_plan[:, :m, :n], log_plan[:, :m, n], log_plan[:, m, :n], log_plan[:, m, n],
@@ -570,7 +582,7 @@ class PartialDSDustbin(_SinkhornFormulation):
         return assignment_nll(assignment, gt_col, gt_row, unmatched_rows=True, unmatched_cols=True)
 
     def extra_repr(self) -> str:
-        return f"{super().extra_repr()}, alpha={float(self.alpha):.3g}"
+        return f"{super().extra_repr()}, alpha={self.alpha.detach().item():.3g}"
 
 
 class RandomAssignment(FineFormulation):
@@ -635,14 +647,17 @@ def extract_matches(assignment: FineAssignment, threshold: float) -> tuple[Tenso
         return empty, empty, empty, assignment.weights.new_zeros(0)
     best_log, best_col = la[:, :num_rows, :num_cols].max(dim=2)  # (P, m)
     weight = assignment.weights.gather(2, best_col[:, :, None]).squeeze(2)  # (P, m)
-    keep = assignment.row_mask & assignment.col_mask.gather(1, best_col) & (weight > 0) & (weight >= threshold)
+    keep = assignment.row_mask & assignment.col_mask.gather(1, best_col)
+    keep = keep & (weight > 0) & (weight >= threshold)
     if assignment.has_dustbin:
         keep = keep & (best_log > la[:, :num_rows, num_cols])
     patch, row = keep.nonzero(as_tuple=True)
     return row, best_col[patch, row], patch, weight[patch, row]
 
 
-def topk_candidates(assignment: FineAssignment, scores: Tensor, k: int) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+def topk_candidates(
+    assignment: FineAssignment, scores: Tensor, k: int
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """Each row's k best columns (by the inner ``log_assignment``) for the next stage.
 
     When a row has fewer than k real columns the rest are padding: index 0, logit ``-inf``, weight 0; a
@@ -662,7 +677,7 @@ def topk_candidates(assignment: FineAssignment, scores: Tensor, k: int) -> tuple
     """
     if k < 1:
         raise ValueError(f"k must be >= 1, got {k}")
-    num_pairs, num_rows, num_cols = scores.shape
+    num_rows, num_cols = scores.shape[1:]
     entry = assignment.entry_mask
     dustbin = assignment.row_dustbin.exp()
     inner = assignment.log_assignment[:, :num_rows, :num_cols]
@@ -670,7 +685,7 @@ def topk_candidates(assignment: FineAssignment, scores: Tensor, k: int) -> tuple
     # real entries rank above padding even where a hard formulation gave them log 0 = -inf
     key = torch.where(entry, inner.clamp_min(neg / 2), neg).detach()
     take = min(k, num_cols)
-    index = key.topk(take, dim=2).indices if take > 0 else key.new_zeros(num_pairs, num_rows, 0, dtype=torch.long)
+    index = key.topk(take, dim=2).indices  # (P, m, take)
     real = entry.gather(2, index)
     logits = torch.where(real, scores.gather(2, index), float("-inf"))
     weights = torch.where(real, assignment.weights.gather(2, index), 0.0)

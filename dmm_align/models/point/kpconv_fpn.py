@@ -15,14 +15,21 @@ fine features are ``out_proj`` at level 0.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 
+import numpy as np
 import torch
 from torch import Tensor, nn
 
 from dmm_align.models.features import PointFeatures, PointPyramid
 from dmm_align.models.point.kpconv import InfluenceCache, KPConvBlock, KPResidualBlock, UnaryBlock
-from dmm_align.models.point.ops import SearchBackend, build_point_pyramid, knn_interpolate, nearest_upsample
+from dmm_align.models.point.ops import (
+    SearchBackend,
+    build_point_pyramid,
+    calibrate_neighbors,
+    knn_interpolate,
+    nearest_upsample,
+)
 from dmm_align.registry import AXES
 
 __all__ = ["KPConvFPN"]
@@ -125,6 +132,16 @@ class KPConvFPN(nn.Module):
             ]
         )
         self.out_proj = nn.Linear(widths[0], fine_dim)
+
+    @torch.no_grad()
+    def calibrate(self, clouds: Iterable[Tensor | np.ndarray]) -> list[int]:
+        """Sets the per-level neighbour caps from data (:func:`calibrate_neighbors`) and returns them."""
+        limits = calibrate_neighbors(
+            clouds, self.num_stages, self.voxel_size, self.radius_factor,
+            voxelize_input=self.voxelize_input, backend=self.search_backend,
+        )
+        self.neighbor_limits.copy_(torch.tensor(limits, dtype=torch.long))
+        return limits
 
     def build_pyramid(self, points: Tensor, lengths: Tensor) -> PointPyramid:
         """The point graph this encoder expects (also usable in a data loader's collate)."""

@@ -1,0 +1,1096 @@
+"""Per-stage inference latency, peak memory and parameter counts of ``matr_baseline``, and fine-stage scaling.
+
+    python benchmarks/latency.py                       # both scales, then the scaling test
+    python benchmarks/latency.py --scales cpu --repeats 5 --threads 2
+    python benchmarks/latency.py --scales --scaling-points 10000 30000   # scaling test only
+
+A benchmark, not a test: it measures on this machine and writes ``<out>/latency.json`` (every run) and
+``<out>/latency.md`` (medians). Weights are random (seed 0): latency does not depend on them, except the
+RANSAC pose, which is also timed on synthetic correspondences of a realistic count (see ``--pose-*``).
+
+Input: a synthetic pair built here (no dataset): a room (back wall, floor, two boxes, a tilted panel) seen
+by a 480x640 camera with intrinsics 585/320/240; the depth map and a textured grayscale image are
+ray-cast from it, and the cloud is sampled on its surfaces (cloud frame = camera frame, 3 mm noise).
+
+Stages are timed in the order of ``RegistrationModule.model_step`` without copying any model code:
+forward hooks on ``matching.coarse`` and ``matching.formulation``, and timing wrappers around the matcher's
+helper functions (patches, ground truth, candidates, extraction), installed in this process only:
+
+- image encoder: ``image_backbone(image)``; point encoder: ``point_backbone(points, lengths)`` (of which
+  the radius-search pyramid);
+- coarse: image and node patches, the coarse attention (per sample), the patch-pair selection;
+- fine: everything else in the matcher except its ground truth: feature gathers, scores, the formulation,
+  top-k candidates, extraction;
+- ground truth in forward: patch overlaps and per-pair GT assignment from the query depth (losses / PIR;
+  computed at inference too);
+- pose: ``pose_solver`` (RANSAC P3P, at most 50000 iterations) on 2000 synthetic correspondences with 50%
+  inliers (in the total) and 10% inliers, and on the model's own correspondences (none with random weights).
+
+Each scale runs in a fresh subprocess, so its peak resident memory (``VmHWM``) is its own. The scaling test
+(also its own subprocess) grows the cloud at a fixed point density by adding rooms that the camera does not
+see, so nodes, and with a fixed number of patch pairs per node the candidate pairs, grow with the points
+while the image, patch size and patch points stay fixed; it reports time against points and the log-log
+slope of a least-squares fit (target <= 1.2). It is then rerun with glibc's mmap for large blocks off
+(:data:`NO_MMAP`), which separates the cost of page-faulting fresh large temporaries at every call from
+the algorithm's own growth.
+
+Use ``--threads 1`` when other jobs share the cores: oversubscribed OpenMP threads make the many small ops
+of the Sinkhorn loops several times slower, and the numbers noisy.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import shlex
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from collections import defaultdict
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import git_commit, machine_info, markdown_table, write_json  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+DEFAULT_OUT = ROOT / "benchmarks" / "results"
+ORIGINAL_HW = (480, 640)
+FOCAL, CX, CY = 585.0, 320.0, 240.0
+ROOM_POINTS = 10_000
+"""Points per room in the scaling test: 10k, 30k, 100k points are 1, 3, 10 rooms at one density."""
+SLOPE_TARGET = 1.2
+NO_MMAP = {"MALLOC_MMAP_MAX_": "0", "MALLOC_TRIM_THRESHOLD_": str(2**40)}
+"""glibc settings of the allocator check: blocks over 32 MiB come from the heap and are reused, instead of
+a fresh mmap (page faults and zeroing) at every call."""
+FORMULATION_PRESETS = {
+    "mutual_topk": "matr_baseline",
+    "strict_ds": "strict_ds",
+    "partial_ds": "partial_ds",
+    "partial_ds_dustbin": "partial_ds_dustbin",
+}
+STAGES = ("image_encoder", "point_encoder", "coarse", "fine", "ground_truth", "pose")
+STAGE_LABELS = {
+    "image_encoder": "image encoder",
+    "point_encoder": "point encoder",
+    "pyramid": "  of which radius-search pyramid",
+    "coarse": "coarse (patches, attention, selection)",
+    "fine": "fine (gathers, scores, formulation, candidates, extraction)",
+    "formulation": "  of which formulation",
+    "ground_truth": "ground truth in forward (patch overlaps, per-pair GT)",
+    "pose": "pose: RANSAC P3P on synthetic correspondences",
+    "total": "total (rows above)",
+    "pose_model": "pose: RANSAC P3P on the model's correspondences",
+    "other": "refinement + hinge (none in this preset)",
+}
+
+
+def _log(message: str, end: str = "\n") -> None:
+    print(message, end=end, flush=True)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# synthetic scene
+
+
+@dataclass(frozen=True)
+class Rect:
+    """A planar parallelogram ``origin + a * u + b * v`` for a, b in [0, 1], with a surface shade."""
+
+    origin: np.ndarray
+    u: np.ndarray
+    v: np.ndarray
+    albedo: float
+
+    @property
+    def normal(self) -> np.ndarray:
+        n = np.cross(self.u, self.v)
+        return n / np.linalg.norm(n)
+
+    @property
+    def area(self) -> float:
+        return float(np.linalg.norm(np.cross(self.u, self.v)))
+
+
+def _rect(origin: tuple[float, ...], u: tuple[float, ...], v: tuple[float, ...], albedo: float) -> Rect:
+    return Rect(np.array(origin, float), np.array(u, float), np.array(v, float), albedo)
+
+
+def _box(low: tuple[float, float, float], size: tuple[float, float, float], albedo: float) -> list[Rect]:
+    """The five faces of an axis-aligned box standing on the floor (camera frame, y down: no bottom face)."""
+    (x, y, z), (sx, sy, sz) = low, size
+    return [
+        _rect((x, y, z), (sx, 0, 0), (0, sy, 0), albedo),  # front
+        _rect((x, y, z + sz), (sx, 0, 0), (0, sy, 0), albedo * 0.9),  # back
+        _rect((x, y, z), (0, 0, sz), (0, sy, 0), albedo * 0.8),  # left
+        _rect((x + sx, y, z), (0, 0, sz), (0, sy, 0), albedo * 0.8),  # right
+        _rect((x, y, z), (sx, 0, 0), (0, 0, sz), albedo * 1.1),  # top
+    ]
+
+
+def room(offset: tuple[float, float] = (0.0, 0.0)) -> list[Rect]:
+    """One room in the camera frame (x right, y down, z forward), shifted by ``offset`` = (dx, dz) metres.
+
+    The unshifted room fills the 480x640 view: a back wall at z = 4 m, the floor 1.2 m below the camera,
+    two boxes and a tilted panel. Rooms shifted by at least (5.2, 0) or (0, 4.6) are hidden from the camera.
+    """
+    dx, dz = offset
+    rects = [
+        _rect((-2.4, -1.8, 4.0), (4.8, 0, 0), (0, 3.0, 0), 0.7),  # back wall
+        _rect((-2.4, 1.2, 0.3), (4.8, 0, 0), (0, 0, 3.7), 0.5),  # floor
+        *_box((-1.3, 0.4, 2.2), (0.8, 0.8, 0.8), 0.9),
+        *_box((0.5, 0.7, 2.8), (0.7, 0.5, 0.6), 0.3),
+        _rect((-0.2, 0.1, 3.3), (0.9, 0, 0.25), (0, 0.9, 0.25), 0.6),  # tilted panel
+    ]
+    shift = np.array([dx, 0.0, dz])
+    return [Rect(r.origin + shift, r.u, r.v, r.albedo) for r in rects]
+
+
+def scene(num_rooms: int) -> list[Rect]:
+    """``num_rooms`` rooms: the visible one first, then hidden ones on a grid behind and beside it."""
+    offsets = sorted(
+        ((5.2 * i, 4.6 * j) for i in range(-3, 4) for j in range(0, 4)), key=lambda o: (math.hypot(*o), o)
+    )
+    if num_rooms > len(offsets):
+        raise ValueError(f"at most {len(offsets)} rooms")
+    return [rect for offset in offsets[:num_rooms] for rect in room(offset)]
+
+
+def intrinsics() -> np.ndarray:
+    return np.array([[FOCAL, 0.0, CX], [0.0, FOCAL, CY], [0.0, 0.0, 1.0]])
+
+
+def render(rects: list[Rect], hw: tuple[int, int] = ORIGINAL_HW) -> tuple[np.ndarray, np.ndarray]:
+    """Ray-casts the scene: (H, W) depth in metres (0 where no surface) and an (H, W) shade in [0, 1]."""
+    height, width = hw
+    rows, cols = np.mgrid[0:height, 0:width].astype(np.float64)
+    rays = np.stack([(cols - CX) / FOCAL, (rows - CY) / FOCAL, np.ones_like(cols)], axis=-1).reshape(-1, 3)
+    depth = np.full(rays.shape[0], np.inf)
+    shade = np.zeros(rays.shape[0])
+    light = np.array([0.3, -1.0, -0.4]) / np.linalg.norm([0.3, -1.0, -0.4])
+    for rect in rects:
+        normal = rect.normal
+        denom = rays @ normal
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = (rect.origin @ normal) / denom  # ray z = 1, so t is the depth
+        hit = np.isfinite(t) & (t > 0) & (t < depth)
+        if not hit.any():
+            continue
+        local = rays[hit] * t[hit, None] - rect.origin
+        gram = np.array([[rect.u @ rect.u, rect.u @ rect.v], [rect.u @ rect.v, rect.v @ rect.v]])
+        ab = np.linalg.solve(gram, np.stack([local @ rect.u, local @ rect.v]))
+        inside = (ab >= 0).all(0) & (ab <= 1).all(0)
+        index = np.flatnonzero(hit)[inside]
+        depth[index] = t[index]
+        a, b = ab[0, inside] * np.linalg.norm(rect.u), ab[1, inside] * np.linalg.norm(rect.v)
+        checker = ((np.floor(a / 0.25) + np.floor(b / 0.25)) % 2) * 0.25 + 0.75
+        shade[index] = rect.albedo * checker * (0.35 + 0.65 * abs(normal @ light))
+    depth = np.where(np.isfinite(depth), depth, 0.0)
+    return depth.reshape(height, width), shade.reshape(height, width)
+
+
+def sample_points(
+    rects: list[Rect], count: int, rng: np.random.Generator, noise: float = 0.003
+) -> np.ndarray:
+    """(count, 3) points uniform by area on the rectangles, with Gaussian noise of ``noise`` metres."""
+    areas = np.array([r.area for r in rects])
+    which = rng.choice(len(rects), size=count, p=areas / areas.sum())
+    a, b = rng.random((2, count))
+    origin = np.stack([r.origin for r in rects])[which]
+    u = np.stack([r.u for r in rects])[which]
+    v = np.stack([r.v for r in rects])[which]
+    points = origin + a[:, None] * u + b[:, None] * v + rng.normal(0.0, noise, (count, 3))
+    return points.astype(np.float32)
+
+
+def make_batch(num_points: int, net_hw: tuple[int, int], num_rooms: int = 1, seed: int = 0) -> Any:
+    """A one-pair :class:`PairBatch` of the synthetic scene; the image and depth show the first room only."""
+    import cv2
+    import torch
+
+    from dmm_align.types import PairBatch
+
+    rng = np.random.default_rng(seed)
+    depth, shade = render(room())
+    shade = np.clip(shade + rng.normal(0.0, 0.02, shade.shape), 0.0, 1.0).astype(np.float32)
+    height, width = net_hw
+    image = cv2.resize(shade, (width, height), interpolation=cv2.INTER_AREA)
+    image = image - image.mean()
+    points = sample_points(scene(num_rooms), num_points, rng)
+    return PairBatch(
+        image=torch.from_numpy(image)[None, None],
+        depth=torch.from_numpy(depth.astype(np.float32))[None],
+        intrinsics=torch.from_numpy(intrinsics().astype(np.float32))[None],
+        image_scale=torch.tensor([[width / ORIGINAL_HW[1], height / ORIGINAL_HW[0]]], dtype=torch.float32),
+        points=torch.from_numpy(points),
+        lengths=torch.tensor([num_points]),
+        cloud_to_image=torch.eye(4)[None],
+        scene=["synthetic_room"],
+        pair_id=[f"synthetic_room_{num_points}"],
+        overlap=torch.tensor([1.0]),
+    )
+
+
+def synthetic_correspondences(batch: Any, count: int, inlier_ratio: float, seed: int = 0) -> Any:
+    """``count`` correspondences of the batch's cloud: a share projected exactly (+1 px noise), the rest
+    random pixels (outliers)."""
+    import torch
+
+    from dmm_align.types import Correspondences
+
+    gen = torch.Generator().manual_seed(seed)
+    points = batch.points_of(0)
+    k = batch.intrinsics[0]
+    projected = points @ k.T
+    pixels = projected[:, :2] / projected[:, 2:]
+    visible = torch.nonzero(
+        (points[:, 2] > 0.1) & (pixels[:, 0] >= 0) & (pixels[:, 0] < ORIGINAL_HW[1])
+        & (pixels[:, 1] >= 0) & (pixels[:, 1] < ORIGINAL_HW[0])
+    ).squeeze(1)
+    num_in = int(round(count * inlier_ratio))
+    inl = visible[torch.randperm(len(visible), generator=gen)[:num_in]]
+    out = torch.randint(len(points), (count - num_in,), generator=gen)
+    sizes = torch.tensor([ORIGINAL_HW[1], ORIGINAL_HW[0]], dtype=torch.float32)
+    pix = torch.cat([
+        pixels[inl] + torch.randn(len(inl), 2, generator=gen), torch.rand(len(out), 2, generator=gen) * sizes
+    ])
+    return Correspondences(
+        pixels=pix, points=torch.cat([points[inl], points[out]]), weights=torch.ones(count),
+        batch_index=torch.zeros(count, dtype=torch.long),
+    )
+
+
+# ----------------------------------------------------------------------------------------------------------
+# instrumentation
+
+
+class Clock:
+    """Accumulates wall time per name from module hooks and function wrappers (no nesting assumed)."""
+
+    def __init__(self) -> None:
+        self.seconds: dict[str, float] = defaultdict(float)
+        self.calls: dict[str, int] = defaultdict(int)
+        self.last_inputs: dict[str, tuple] = {}
+
+    def reset(self) -> None:
+        self.seconds.clear()
+        self.calls.clear()
+
+    def wrap(self, name: str, fn: Callable[..., Any], keep_inputs: bool = False) -> Callable[..., Any]:
+        def timed(*args: Any, **kwargs: Any) -> Any:
+            start = time.perf_counter()
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                self.seconds[name] += time.perf_counter() - start
+                self.calls[name] += 1
+                if keep_inputs:
+                    self.last_inputs[name] = args
+
+        return timed
+
+    def hook(self, name: str, module: Any, keep_inputs: bool = False) -> list[Any]:
+        """Forward pre/post hooks on ``module`` adding its forward time to ``name``; returns the handles."""
+        start: list[float] = []
+
+        def pre(_module: Any, args: tuple) -> None:
+            start.append(time.perf_counter())
+            if keep_inputs:
+                self.last_inputs[name] = args
+
+        def post(_module: Any, _args: tuple, _output: Any) -> None:
+            self.seconds[name] += time.perf_counter() - start.pop()
+            self.calls[name] += 1
+
+        return [module.register_forward_pre_hook(pre), module.register_forward_hook(post)]
+
+
+MATCHER_FUNCTIONS = {
+    "image_patches": "patches",
+    "point_patches": "patches",
+    "fine_pixel_geometry": "ground_truth",
+    "patch_overlaps": "ground_truth",
+    "local_ground_truth": "ground_truth",
+    "topk_candidates": "candidates",
+    "extract_matches": "candidates",
+}
+"""Helpers that ``CoarseToFineMatching.forward`` looks up in its module at call time, and their bucket."""
+
+
+@contextmanager
+def instrumented(model: Any, clock: Clock, select: Callable[..., Any] | None = None) -> Iterator[None]:
+    """Times the matcher's parts into ``clock`` (and optionally replaces the coarse selection rule).
+
+    Buckets: ``coarse_attention`` (``matching.coarse`` forward), ``select``, ``formulation``
+    (``matching.formulation`` forward, inputs kept), ``patches``, ``ground_truth``, ``candidates`` and
+    ``pyramid`` (``point_backbone.build_pyramid``). Everything is restored on exit.
+    """
+    import dmm_align.models.matching.matchers as matchers
+
+    matching, coarse = model.matching, model.matching.coarse
+    handles = clock.hook("coarse_attention", coarse)
+    handles += clock.hook("formulation", matching.formulation, keep_inputs=True)
+    patched: list[tuple[Any, str, Any, bool]] = []
+
+    def patch(owner: Any, name: str, bucket: str, replacement: Callable[..., Any] | None = None) -> None:
+        own = name in vars(owner)
+        original = getattr(owner, name)
+        setattr(owner, name, clock.wrap(bucket, replacement or original))
+        patched.append((owner, name, original, own))
+
+    for name, bucket in MATCHER_FUNCTIONS.items():
+        if hasattr(matchers, name):
+            patch(matchers, name, bucket)
+        else:
+            _log(f"warning: matchers.{name} not found; its time counts as fine-stage glue")
+    patch(coarse, "select", "select", select)
+    if hasattr(model.point_backbone, "build_pyramid"):
+        patch(model.point_backbone, "build_pyramid", "pyramid")
+    try:
+        yield
+    finally:
+        for handle in handles:
+            handle.remove()
+        for owner, name, original, own in reversed(patched):
+            if own:
+                setattr(owner, name, original)
+            else:
+                delattr(owner, name)
+
+
+def pairs_per_node(coarse: Any) -> Callable[..., Any]:
+    """A selection rule for the scaling test: every usable node with its ``coarse.topk`` most similar
+    patches, so the candidate pairs grow with the nodes (the model's rule caps them near 3 per patch)."""
+    import torch
+
+    def select(similarity: Any, node_valid: Any) -> tuple[Any, Any]:
+        k = min(coarse.topk, similarity.shape[0])
+        img_patch = similarity.topk(k, dim=0).indices  # (k, N_c)
+        node = torch.arange(similarity.shape[1], device=similarity.device).expand(k, -1)
+        keep = node_valid[None].expand(k, -1)
+        return img_patch[keep], node[keep]
+
+    return select
+
+
+# ----------------------------------------------------------------------------------------------------------
+# measurement helpers
+
+
+def _ms(seconds: float) -> float:
+    return round(seconds * 1000.0, 3)
+
+
+def summarize(runs: list[dict[str, float]]) -> dict[str, dict[str, float]]:
+    """Per key: median, min, max over the runs (ms)."""
+    keys = runs[0].keys()
+    return {
+        key: {
+            "median": round(statistics.median(r[key] for r in runs), 3),
+            "min": round(min(r[key] for r in runs), 3),
+            "max": round(max(r[key] for r in runs), 3),
+        }
+        for key in keys
+    }
+
+
+def memory_status() -> dict[str, float]:
+    """Current and peak resident set of this process, MiB (``/proc/self/status``, else ``ru_maxrss``)."""
+    try:
+        lines = Path("/proc/self/status").read_text().splitlines()
+        fields = dict(line.split(":", 1) for line in lines if line.startswith("Vm"))
+        return {
+            "rss_mib": round(int(fields["VmRSS"].split()[0]) / 1024, 1),
+            "peak_rss_mib": round(int(fields["VmHWM"].split()[0]) / 1024, 1),
+        }
+    except (OSError, KeyError):
+        import resource
+
+        peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # KiB on Linux
+        return {"rss_mib": float("nan"), "peak_rss_mib": round(peak, 1)}
+
+
+def count_params(module: Any) -> int:
+    return sum(p.numel() for p in module.parameters())
+
+
+def parameter_counts(model: Any) -> dict[str, int]:
+    """Parameters per component, and their total."""
+    matching = model.matching
+    counts = {
+        "image_backbone": count_params(model.image_backbone),
+        "point_backbone": count_params(model.point_backbone),
+        "coarse": count_params(matching.coarse) if hasattr(matching, "coarse") else 0,
+        "formulation": count_params(matching.formulation) if hasattr(matching, "formulation") else 0,
+    }
+    counts["matching_other"] = count_params(matching) - counts["coarse"] - counts["formulation"]
+    for name in ("refinement", "hinge", "distillation", "pose_solver"):
+        counts[name] = count_params(getattr(model, name))
+    counts["total"] = count_params(model)
+    return counts
+
+
+def overrides(preset: str, scale: str) -> list[str]:
+    """The ``eval`` overrides of a preset at a scale (no logger; the run folder is never written)."""
+    return [f"model={preset}", f"scale={scale}", "logger=none", "paths.run_dir=/tmp/dmm_align_bench"]
+
+
+def build(preset: str, scale: str) -> tuple[Any, Any]:
+    """Composes ``eval`` with the preset and scale and builds the model in eval mode (seed 0)."""
+    import torch
+
+    from dmm_align.config import compose
+    from dmm_align.tasks import build_model
+
+    cfg = compose("eval", overrides(preset, scale))
+    torch.manual_seed(0)
+    model = build_model(cfg).eval()
+    return cfg, model
+
+
+def timed_pass(
+    model: Any,
+    batch: Any,
+    clock: Clock,
+    pose_corrs: dict[str, Any],
+    img_feats: Any = None,
+    pcd_feats: Any = None,
+) -> tuple[dict[str, float], dict[str, Any]]:
+    """One inference pass in ``model_step`` order, printing each stage's time as it ends.
+
+    Returns the stage times (ms) and counts (points, nodes, patch pairs, correspondences).
+
+    Args:
+        model: the built model, inside :func:`instrumented` with ``clock``.
+        batch: the pair.
+        clock: the clock of the instrumentation.
+        pose_corrs: synthetic correspondences to time the pose solver on, by result key (``pose`` first).
+        img_feats, pcd_feats: precomputed encoder outputs (that encoder is then not run and gets 0 ms).
+    """
+    clock.reset()
+    t = time.perf_counter
+
+    def show(name: str, seconds: float) -> None:
+        _log(f" {name} {seconds * 1000:.0f} ms", end="")
+
+    start = t()
+    if img_feats is None:
+        img_feats = model.image_backbone(batch.image)
+        show("image", t() - start)
+    t_img = t()
+    if pcd_feats is None:
+        pcd_feats = model.point_backbone(batch.points, batch.lengths)
+        show("point", t() - t_img)
+    t_pcd = t()
+    matching = model.matching(batch, img_feats, pcd_feats)
+    t_match = t()
+    s = clock.seconds
+    coarse = s["patches"] + s["coarse_attention"] + s["select"]
+    fine = (t_match - t_pcd) - coarse - s["ground_truth"]
+    show("coarse", coarse)
+    show("fine", fine)
+    show("(formulation", s["formulation"])
+    _log(")", end="")
+    show("ground-truth", s["ground_truth"])
+    matching = model.refinement(matching, batch)
+    hinge = model.hinge(matching.correspondences, batch)
+    t_other = t()
+    pose_model = model.pose_solver(hinge.correspondences.detach(), batch.intrinsics, batch.batch_size)
+    t_pose_model = t()
+    pose_times, pose_inliers = {}, {}
+    for key, corr in pose_corrs.items():
+        begin = t()
+        pose = model.pose_solver(corr, batch.intrinsics, batch.batch_size)
+        pose_times[key] = _ms(t() - begin)
+        pose_inliers[key] = int(pose.num_inliers[0]) if pose.num_inliers is not None else None
+        show(key, t() - begin)
+    times = {
+        "image_encoder": _ms(t_img - start),
+        "point_encoder": _ms(t_pcd - t_img),
+        "pyramid": _ms(s["pyramid"]),
+        "coarse": _ms(coarse),
+        "coarse_attention": _ms(s["coarse_attention"]),
+        "fine": _ms(fine),
+        "formulation": _ms(s["formulation"]),
+        "candidates": _ms(s["candidates"]),
+        "ground_truth": _ms(s["ground_truth"]),
+        "matching": _ms(t_match - t_pcd),
+        "other": _ms(t_other - t_match),
+        "pose_model": _ms(t_pose_model - t_other),
+        **pose_times,
+    }
+    times["total"] = round(sum(times.get(k, 0.0) for k in (*STAGES, "other")), 3)
+    fine_inputs = clock.last_inputs.get("formulation")
+    counts = {
+        "points": int(batch.points.shape[0]),
+        "nodes": int(pcd_feats.points_c.shape[0]),
+        "patch_pairs": int(fine_inputs[0].shape[0]) if fine_inputs else 0,
+        "fine_matrix": list(fine_inputs[0].shape[1:]) if fine_inputs else [],
+        "model_correspondences": len(hinge.correspondences),
+        "model_pose_success": bool(pose_model.success[0]),
+        "synthetic_pose_inliers": pose_inliers,
+    }
+    return times, counts
+
+
+def pose_inputs(batch: Any, count: int, ratios: list[float]) -> dict[str, Any]:
+    """Synthetic correspondences per inlier ratio, keyed ``pose`` (the first) then ``pose_inliers_<pct>``."""
+    keys = ["pose", *(f"pose_inliers_{round(ratio * 100)}" for ratio in ratios[1:])]
+    return {key: synthetic_correspondences(batch, count, ratio) for key, ratio in zip(keys, ratios)}
+
+
+def repeat(
+    label: str, repeats: int, fn: Callable[[], tuple[dict[str, float], dict[str, Any]]]
+) -> tuple[list[dict[str, float]], dict[str, Any]]:
+    """One warm-up then ``repeats`` timed calls of ``fn`` (which prints its stages), one line per call."""
+    runs, counts = [], {}
+    for index in range(repeats + 1):
+        _log(f"[{label}] {'warm-up' if index == 0 else f'run {index}/{repeats}'}:", end="")
+        times, counts = fn()
+        _log("")
+        if index:
+            runs.append(times)
+    return runs, counts
+
+
+def formulation_times(
+    scale: str,
+    inputs: tuple,
+    repeats: int,
+    label: str,
+    names: list[str] | None = None,
+    iterations: int | None = None,
+) -> dict[str, Any]:
+    """Each formulation on the same captured ``(scores, row_mask, col_mask)``.
+
+    ``repeats`` timed runs after a warm-up; when the warm-up itself takes over a second it counts as the
+    first run (warm-up effects are milliseconds, and Sinkhorn at the paper scale takes seconds).
+
+    Args:
+        scale: the scale of the formulation configs.
+        inputs: the formulation's inputs, captured by :func:`instrumented`.
+        repeats: timed runs.
+        label: progress prefix.
+        names: formulations to time (default all of :data:`FORMULATION_PRESETS`).
+        iterations: overrides the Sinkhorn iterations (the scaling test; cost is linear in them).
+    """
+    import torch
+    from hydra.utils import instantiate
+
+    from dmm_align.config import compose
+
+    results = {}
+    for name in names if names is not None else FORMULATION_PRESETS:
+        preset = FORMULATION_PRESETS[name]
+        cfg = compose("eval", overrides(preset, scale))
+        torch.manual_seed(0)
+        formulation = instantiate(cfg.model.matching, _convert_="partial").formulation.eval()
+        if iterations is not None and hasattr(formulation, "iterations"):
+            formulation.iterations = int(iterations)
+        runs: list[float] = []
+        warm = False
+        while len(runs) < repeats:
+            start = time.perf_counter()
+            formulation(*inputs)
+            elapsed = time.perf_counter() - start
+            if warm or elapsed > 1.0:
+                runs.append(_ms(elapsed))
+            warm = True
+        results[name] = {
+            "iterations": getattr(formulation, "iterations", None),
+            "runs_ms": runs,
+            "median": round(statistics.median(runs), 3),
+            "min": min(runs),
+            "max": max(runs),
+        }
+        _log(f"[{label}] formulation {name}: median {results[name]['median']:.0f} ms")
+    return results
+
+
+# ----------------------------------------------------------------------------------------------------------
+# workers (each in its own process)
+
+
+def worker_scale(
+    scale: str, repeats: int, pose_count: int, pose_ratios: list[float], formulations: bool
+) -> dict[str, Any]:
+    """Per-stage latency, memory and parameters of matr_baseline at one scale."""
+    import torch
+
+    memory_start = memory_status()
+    cfg, model = build("matr_baseline", scale)
+    memory_built = memory_status()
+    net_hw = (int(cfg.scale.image_height), int(cfg.scale.image_width))
+    num_points = int(cfg.scale.point_cap)
+    batch = make_batch(num_points, net_hw)
+    pose_corrs = pose_inputs(batch, pose_count, pose_ratios)
+    clock = Clock()
+    _log(f"[{scale}] image {net_hw[0]}x{net_hw[1]}, {num_points} points, {repeats} runs after 1 warm-up")
+    with torch.no_grad(), instrumented(model, clock):
+        runs, counts = repeat(scale, repeats, lambda: timed_pass(model, batch, clock, pose_corrs))
+        memory_inference = memory_status()
+        inputs = clock.last_inputs["formulation"]
+    result = {
+        "scale": scale,
+        "input": {
+            "image_hw": list(net_hw), "original_hw": list(ORIGINAL_HW), "points": num_points,
+            "patch_size": int(cfg.scale.patch_size), "patch_points": int(cfg.scale.patch_points),
+            "fine_stride": int(cfg.scale.fine_stride), "voxel_size": float(cfg.scale.voxel_size),
+            "ransac_iterations": int(model.pose_solver.iterations),
+            "pose_correspondences": {
+                "count": pose_count, "inlier_ratios": dict(zip(pose_corrs, pose_ratios)),
+            },
+        },
+        "repeats": repeats,
+        "counts": counts,
+        "runs_ms": runs,
+        "summary_ms": summarize(runs),
+        "params": parameter_counts(model),
+        "memory_mib": {
+            "after_imports": memory_start["rss_mib"],
+            "after_build": memory_built["rss_mib"],
+            "peak_inference": memory_inference["peak_rss_mib"],
+        },
+    }
+    if formulations:
+        with torch.no_grad():
+            result["formulations"] = formulation_times(scale, inputs, repeats, scale)
+        result["memory_mib"]["peak_with_formulations"] = memory_status()["peak_rss_mib"]
+    return result
+
+
+def loglog_slope(sizes: list[float], times: list[float]) -> float:
+    """Least-squares slope of log(time) against log(size)."""
+    x, y = np.log(np.asarray(sizes, float)), np.log(np.maximum(np.asarray(times, float), 1e-9))
+    return float(np.polyfit(x, y, 1)[0])
+
+
+def worker_scaling(
+    scale: str,
+    sizes: list[int],
+    repeats: int,
+    formulations: list[str],
+    sinkhorn_iterations: int,
+    modes: list[str],
+) -> dict[str, Any]:
+    """Point encoder and fine-stage time against the number of points, everything else fixed.
+
+    Args:
+        scale: the model's scale.
+        sizes: cloud sizes.
+        repeats: timed runs per number.
+        formulations: formulations also timed alone on the ``pairs_per_node`` matrices.
+        sinkhorn_iterations: their Sinkhorn iterations.
+        modes: selection rules, from ``pairs_per_node`` (the gated one) and ``model_selection``.
+    """
+    import torch
+
+    cfg, model = build("matr_baseline", scale)
+    net_hw = (int(cfg.scale.image_height), int(cfg.scale.image_width))
+    clock = Clock()
+    rows = []
+    with torch.no_grad():
+        base = make_batch(ROOM_POINTS, net_hw, 1)
+        img_feats = model.image_backbone(base.image)  # the same image at every size
+        for size in sizes:
+            rooms = max(1, round(size / ROOM_POINTS))
+            batch = make_batch(size, net_hw, rooms)
+            label = f"scaling {size}"
+            _log(f"[{label}] {rooms} room(s), {repeats} runs after 1 warm-up")
+            row: dict[str, Any] = {"points": size, "rooms": rooms}
+            encoder_runs: list[dict[str, float]] = []
+            with instrumented(model, clock):
+                for index in range(repeats + 1):
+                    clock.reset()
+                    start = time.perf_counter()
+                    pcd_feats = model.point_backbone(batch.points, batch.lengths)
+                    elapsed = time.perf_counter() - start
+                    times = {"point_encoder": _ms(elapsed), "pyramid": _ms(clock.seconds["pyramid"])}
+                    _log(f"[{label}] point encoder {'warm-up' if index == 0 else f'run {index}/{repeats}'}: "
+                         f"{times['point_encoder']:.0f} ms")
+                    if index:
+                        encoder_runs.append(times)
+            row["point_encoder"] = {"runs_ms": encoder_runs, "summary_ms": summarize(encoder_runs)}
+            rules = {"pairs_per_node": pairs_per_node(model.matching.coarse), "model_selection": None}
+            for mode in modes:
+                select = rules[mode]
+                with instrumented(model, clock, select):
+                    run = lambda: timed_pass(model, batch, clock, {}, img_feats, pcd_feats)  # noqa: E731
+                    runs, counts = repeat(f"{label} {mode}", repeats, run)
+                    inputs = clock.last_inputs.pop("formulation")
+                row[mode] = {"counts": counts, "runs_ms": runs, "summary_ms": summarize(runs)}
+                if mode == "pairs_per_node" and formulations:
+                    row[mode]["formulations"] = formulation_times(
+                        scale, inputs, repeats, label, formulations, sinkhorn_iterations
+                    )
+                del inputs
+            rows.append(row)
+    return {
+        "scale": scale,
+        "room_points": ROOM_POINTS,
+        "repeats": repeats,
+        "sinkhorn_iterations": sinkhorn_iterations,
+        "rows": rows,
+        "slopes": scaling_slopes(rows),
+    }
+
+
+def scaling_slopes(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    """Log-log slopes against points of the median times (and counts), per selection mode."""
+    sizes = [row["points"] for row in rows]
+
+    def slope(values: list[float]) -> float:
+        return round(loglog_slope(sizes, values), 3)
+
+    encoder = [row["point_encoder"]["summary_ms"] for row in rows]
+    slopes: dict[str, Any] = {
+        "point_encoder": slope([summary["point_encoder"]["median"] for summary in encoder]),
+        "pyramid": slope([summary["pyramid"]["median"] for summary in encoder]),
+        "nodes": slope([row["pairs_per_node"]["counts"]["nodes"] for row in rows]),
+    }
+    for mode in ("pairs_per_node", "model_selection"):
+        if mode not in rows[0]:
+            continue
+        slopes[mode] = {
+            key: slope([row[mode]["summary_ms"][key]["median"] for row in rows])
+            for key in ("coarse", "fine", "formulation", "ground_truth", "matching")
+        }
+        pairs = [row[mode]["counts"]["patch_pairs"] for row in rows]
+        slopes[mode]["patch_pairs"] = slope(pairs)
+        fine = [row[mode]["summary_ms"]["fine"]["median"] for row in rows]
+        varied = len(set(pairs)) > 1
+        slopes[mode]["fine_against_pairs"] = round(loglog_slope(pairs, fine), 3) if varied else None
+        for name in rows[0][mode].get("formulations", {}):
+            medians = [row[mode]["formulations"][name]["median"] for row in rows]
+            slopes[mode][f"formulation_{name}"] = slope(medians)
+    return slopes
+
+
+# ----------------------------------------------------------------------------------------------------------
+# report
+
+
+def _fmt(value: float) -> str:
+    return f"{value:,.0f}" if value >= 100 else f"{value:.1f}"
+
+
+def stage_table(result: dict[str, Any]) -> str:
+    """Median / min / max per stage of one scale."""
+    summary, ratios = result["summary_ms"], result["input"]["pose_correspondences"]["inlier_ratios"]
+    count = result["input"]["pose_correspondences"]["count"]
+    labels = dict(STAGE_LABELS)
+    for key, ratio in ratios.items():
+        labels[key] = f"pose: RANSAC P3P, {count} synthetic correspondences, {ratio:.0%} inliers"
+    pose_rows = [key for key in ratios if key != "pose"]
+    keys = ("image_encoder", "point_encoder", "pyramid", "coarse", "fine", "formulation", "ground_truth",
+            "pose", "other", "total", *pose_rows, "pose_model")
+    rows = [[labels[k], *(_fmt(summary[k][stat]) for stat in ("median", "min", "max"))] for k in keys]
+    return markdown_table(["stage", "median ms", "min ms", "max ms"], rows)
+
+
+def write_report(payload: dict[str, Any], out: Path) -> str:
+    """Writes ``latency.md`` from the payload and returns its text."""
+    load = payload["load_average"]
+    lines = [
+        "# Inference latency of matr_baseline",
+        "",
+        f"- command: `{payload['command']}`",
+        f"- machine: {payload['machine']}",
+        f"- git commit: {payload['git_commit']}; date: {payload['date']}; "
+        f"whole run {payload['wall_s']:.0f} s",
+        f"- load average (1 min) at start / end: {load[0]:.2f} / {load[1]:.2f}"
+        + (" (other jobs were running: timings are inflated and noisy)" if max(load) > 0.5 else ""),
+        "- weights: random init (seed 0), eval mode, no grad: latency only. Input: one synthetic pair (a "
+        "ray-cast room at 480x640, intrinsics 585/320/240, cloud sampled on its surfaces).",
+        "- every number is the median of the runs after 1 warm-up (count per section); latency.json has "
+        "every run.",
+        "- pose: RANSAC P3P (at most 50000 iterations; OpenCV stops once 99% confident, so its time depends "
+        "on the inlier ratio) on synthetic correspondences of a realistic count; the first ratio is in the "
+        "total.",
+        "",
+    ]
+    for scale, result in payload["scales"].items():
+        inp, counts = result["input"], result["counts"]
+        lines += [
+            f"## Scale `{scale}` ({result['repeats']} runs)",
+            "",
+            f"Image {inp['image_hw'][0]}x{inp['image_hw'][1]} (fine stride {inp['fine_stride']}), "
+            f"{inp['points']:,} points (voxel {inp['voxel_size']} m), {counts['nodes']} nodes, "
+            f"{counts['patch_pairs']} candidate patch pairs of {counts['fine_matrix'][0]} pixels x "
+            f"{counts['fine_matrix'][1]} points, {counts['model_correspondences']} model correspondences.",
+            "",
+            stage_table(result),
+            "",
+        ]
+        if counts["model_correspondences"] == 0:
+            lines += [
+                "The random-weight model gives no correspondence (fine mutual top-k needs cosine >= 0.75), "
+                "so the last row is the solver's early exit, and the coarse stage falls back to its best "
+                f"{counts['patch_pairs']} pairs.",
+                "",
+            ]
+        memory = result["memory_mib"]
+        lines += [
+            f"Resident memory (fresh process): {memory['after_imports']:,.0f} MiB after imports, "
+            f"{memory['after_build']:,.0f} MiB after building the model, "
+            f"peak {memory['peak_inference']:,.0f} MiB after the inference runs"
+            + (
+                f", {memory['peak_with_formulations']:,.0f} MiB after the formulation comparison."
+                if "peak_with_formulations" in memory
+                else "."
+            ),
+            "",
+        ]
+        if "formulations" in result:
+            rows = [
+                [name, str(value["iterations"] or "-"), *(_fmt(value[s]) for s in ("median", "min", "max"))]
+                for name, value in result["formulations"].items()
+            ]
+            lines += [
+                "Fine formulations alone on this scale's captured patch-pair scores (the same input for "
+                "each):",
+                "",
+                markdown_table(["formulation", "iterations", "median ms", "min ms", "max ms"], rows),
+                "",
+            ]
+    if payload["scales"]:
+        names = list(next(iter(payload["scales"].values()))["params"])
+        results = list(payload["scales"].values())
+        rows = [[name, *(f"{result['params'][name]:,}" for result in results)] for name in names]
+        lines += ["## Parameters", "", markdown_table(["component", *payload["scales"]], rows), ""]
+    if payload.get("scaling"):
+        lines += scaling_report(payload["scaling"], payload.get("scaling_allocator_check"))
+    text = "\n".join(lines)
+    (out / "latency.md").write_text(text)
+    return text
+
+
+def scaling_verdict(scaling: dict[str, Any]) -> tuple[float, bool]:
+    """The gated slope (fine stage, pairs per node fixed) and whether it meets :data:`SLOPE_TARGET`."""
+    gate = scaling["slopes"]["pairs_per_node"]["fine"]
+    return gate, gate <= SLOPE_TARGET
+
+
+def scaling_report(scaling: dict[str, Any], check: dict[str, Any] | None = None) -> list[str]:
+    """The scaling section: the table per size, the slopes, the verdict, and the allocator check."""
+    rows_data, slopes = scaling["rows"], scaling["slopes"]
+    gate, passed = scaling_verdict(scaling)
+    names = list(rows_data[0]["pairs_per_node"].get("formulations", {}))
+    has_model = "model_selection" in rows_data[0]
+    lines = [
+        f"## Fine-stage scaling (scale `{scaling['scale']}`, {scaling['repeats']} runs)",
+        "",
+        f"The cloud grows at a fixed density, {scaling['room_points']:,} points per room, by adding rooms "
+        "the camera does not see: the image, patch size and patch points stay fixed and the nodes grow with "
+        "the points. With `pairs_per_node` every usable node is paired with its `coarse.topk` most similar "
+        "patches, so the candidate patch pairs grow with the nodes; the model's own rule (mutual top-k, "
+        "`model sel.`) caps them near 3 per image patch. Times in ms"
+        + (f"; the {', '.join(names)} formulation with {scaling['sinkhorn_iterations']} Sinkhorn iterations "
+           "(cost is linear in them; the model uses 100)." if names else "."),
+        "",
+    ]
+    headers = [
+        "points", "nodes", "pairs", "point encoder", "coarse", "fine", "of which formulation", "ground truth",
+        *[f"{name} formulation" for name in names],
+        *(["pairs (model sel.)", "fine (model sel.)"] if has_model else []),
+    ]
+    rows = []
+    for row in rows_data:
+        fixed = row["pairs_per_node"]
+        s = fixed["summary_ms"]
+        model_sel = row.get("model_selection")
+        rows.append([
+            f"{row['points']:,}", str(fixed["counts"]["nodes"]), str(fixed["counts"]["patch_pairs"]),
+            _fmt(row["point_encoder"]["summary_ms"]["point_encoder"]["median"]), _fmt(s["coarse"]["median"]),
+            _fmt(s["fine"]["median"]), _fmt(s["formulation"]["median"]), _fmt(s["ground_truth"]["median"]),
+            *[_fmt(fixed["formulations"][name]["median"]) for name in names],
+            *([str(model_sel["counts"]["patch_pairs"]), _fmt(model_sel["summary_ms"]["fine"]["median"])]
+              if model_sel else []),
+        ])
+    fixed_slopes = slopes["pairs_per_node"]
+    model_slopes = slopes.get("model_selection")
+    rows.append([
+        "**log-log slope**", f"{slopes['nodes']:.2f}", f"{fixed_slopes['patch_pairs']:.2f}",
+        f"{slopes['point_encoder']:.2f}",
+        *[f"{fixed_slopes[k]:.2f}" for k in ("coarse", "fine", "formulation", "ground_truth")],
+        *[f"{fixed_slopes[f'formulation_{name}']:.2f}" for name in names],
+        *([f"{model_slopes['patch_pairs']:.2f}", f"{model_slopes['fine']:.2f}"] if model_slopes else []),
+    ])
+    lines += [
+        markdown_table(headers, rows),
+        "",
+        f"**Fine stage: log-log slope {gate:.2f} against points (pairs per node fixed), target <= "
+        f"{SLOPE_TARGET}: {'PASS' if passed else 'FAIL'}.** Against the candidate pairs instead: "
+        f"{fixed_slopes['fine_against_pairs']:.2f}. Point encoder slope {slopes['point_encoder']:.2f}.",
+        "",
+    ]
+    if check:
+        check_gate, check_passed = scaling_verdict(check)
+        check_slopes = check["slopes"]["pairs_per_node"]
+        env = " ".join(f"`{key}={value}`" for key, value in check["env"].items())
+        table = [
+            [f"{row['points']:,}", str(row["pairs_per_node"]["counts"]["patch_pairs"]),
+             *(_fmt(row["pairs_per_node"]["summary_ms"][key]["median"]) for key in ("fine", "formulation"))]
+            for row in check["rows"]
+        ]
+        table.append(["**log-log slope**", f"{check_slopes['patch_pairs']:.2f}",
+                      f"{check_slopes['fine']:.2f}", f"{check_slopes['formulation']:.2f}"])
+        lines += [
+            f"Allocator check: the same test in a process with {env}, so that glibc serves blocks over "
+            "32 MiB from its heap and reuses them, instead of a fresh mmap (page faults, zeroed pages) at "
+            "every call. The fine stage's temporaries pass 32 MiB between the smallest and the largest size:",
+            "",
+            markdown_table(["points", "pairs", "fine", "of which formulation"], table),
+            "",
+            f"Fine-stage slope with the heap allocator: {check_gate:.2f} "
+            f"({'PASS' if check_passed else 'FAIL'} against {SLOPE_TARGET}).",
+            "",
+        ]
+    return lines
+
+
+# ----------------------------------------------------------------------------------------------------------
+# command line
+
+
+def _load_average() -> float:
+    try:
+        return os.getloadavg()[0]
+    except OSError:
+        return float("nan")
+
+
+def _run_worker(argv: list[str], worker: str, env: dict[str, str] | None = None) -> dict[str, Any]:
+    """Runs ``worker`` in a fresh interpreter with the same arguments (so its peak memory is its own),
+    with ``env`` added to the environment, and reads its JSON result."""
+    with tempfile.TemporaryDirectory() as tmp:
+        result_file = Path(tmp) / "result.json"
+        command = [
+            sys.executable, str(Path(__file__).resolve()), *argv,
+            "--worker", worker, "--result-file", str(result_file),
+        ]
+        subprocess.run(command, check=True, cwd=ROOT, env={**os.environ, **(env or {})})
+        return json.loads(result_file.read_text())
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(
+        description="Per-stage inference latency, peak memory and parameters of matr_baseline at each scale, "
+        "and the fine stage's time against the number of points (log-log slope, target <= 1.2). Random "
+        "weights, a synthetic pair built in the script; writes latency.json (every run) and latency.md.",
+    )
+    parser.add_argument("--scales", nargs="*", default=["cpu", "paper"], choices=["cpu", "paper"],
+                        help="scales to measure (default: cpu paper; none: only the scaling test)")
+    parser.add_argument("--repeats", type=int, default=5,
+                        help="timed runs per number at the cpu scale, after 1 warm-up (default 5)")
+    parser.add_argument("--paper-repeats", type=int, default=3,
+                        help="timed runs at the paper scale (default 3)")
+    parser.add_argument("--threads", type=int, default=os.cpu_count() or 1,
+                        help="torch threads (default: all cores; use 1 when other jobs share the cores)")
+    parser.add_argument("--out", type=Path, default=DEFAULT_OUT,
+                        help="output folder (default benchmarks/results)")
+    parser.add_argument("--scaling-points", type=int, nargs="*", default=[10_000, 30_000, 100_000],
+                        help="cloud sizes of the scaling test (default 10000 30000 100000; none: skip it)")
+    parser.add_argument("--scaling-scale", default="cpu", choices=["cpu", "paper"],
+                        help="scale of the scaling test (default cpu)")
+    parser.add_argument("--scaling-repeats", type=int, default=3,
+                        help="timed runs per size in the scaling test (default 3)")
+    parser.add_argument("--scaling-formulations", nargs="*", default=["partial_ds_dustbin"],
+                        choices=list(FORMULATION_PRESETS),
+                        help="formulations also timed alone per size (default partial_ds_dustbin; "
+                        "none: skip)")
+    parser.add_argument("--scaling-sinkhorn-iterations", type=int, default=10,
+                        help="Sinkhorn iterations of those formulations in the scaling test (default 10)")
+    parser.add_argument("--scaling-modes", nargs="+", default=["pairs_per_node", "model_selection"],
+                        choices=["pairs_per_node", "model_selection"],
+                        help="patch-pair selection rules of the scaling test (default both)")
+    parser.add_argument("--no-allocator-check", action="store_true",
+                        help="skip the scaling test's rerun with glibc's mmap for large blocks off")
+    parser.add_argument("--pose-count", type=int, default=2000,
+                        help="synthetic correspondences for the pose stage (default 2000)")
+    parser.add_argument("--pose-inliers", type=float, nargs="+", default=[0.5, 0.1],
+                        help="their inlier ratios; the first is in the total (default 0.5 0.1)")
+    parser.add_argument("--no-formulations", action="store_true",
+                        help="skip the per-scale formulation comparison")
+    parser.add_argument("--worker", help=argparse.SUPPRESS)
+    parser.add_argument("--result-file", type=Path, help=argparse.SUPPRESS)
+    return parser.parse_args(argv)
+
+
+def main(argv: list[str] | None = None) -> None:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    args = parse_args(argv)
+    import torch
+
+    torch.set_num_threads(args.threads)
+    if args.worker:
+        if args.worker.startswith("scale:"):
+            scale = args.worker.split(":", 1)[1]
+            repeats = args.paper_repeats if scale == "paper" else args.repeats
+            result = worker_scale(
+                scale, repeats, args.pose_count, args.pose_inliers, not args.no_formulations
+            )
+        elif args.worker == "scaling":
+            result = worker_scaling(
+                args.scaling_scale, args.scaling_points, args.scaling_repeats, args.scaling_formulations,
+                args.scaling_sinkhorn_iterations, args.scaling_modes,
+            )
+        else:
+            raise SystemExit(f"unknown worker {args.worker!r}")
+        result["threads"] = torch.get_num_threads()
+        write_json(args.result_file, result)
+        return
+
+    load = [_load_average()]
+    started = time.time()
+    payload: dict[str, Any] = {
+        "benchmark": "latency",
+        "command": shlex.join(["python", "benchmarks/latency.py", *argv]),
+        "machine": machine_info(),
+        "git_commit": git_commit(),
+        "date": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        "threads": args.threads,
+        "weights": "random init (seed 0), eval mode, torch.no_grad: latency only",
+        "input": "synthetic ray-cast room pair (480x640, intrinsics 585/320/240), built in the script",
+        "scales": {},
+        "scaling": None,
+        "scaling_allocator_check": None,
+    }
+    for scale in args.scales:
+        payload["scales"][scale] = _run_worker(argv, f"scale:{scale}")
+        load.append(_load_average())
+    if args.scaling_points:
+        payload["scaling"] = _run_worker(argv, "scaling")
+        load.append(_load_average())
+        if not args.no_allocator_check:
+            settings = " ".join(f"{key}={value}" for key, value in NO_MMAP.items())
+            _log(f"allocator check: the scaling test again with {settings}")
+            check = [*argv, "--scaling-modes", "pairs_per_node", "--scaling-formulations"]
+            payload["scaling_allocator_check"] = {"env": NO_MMAP, **_run_worker(check, "scaling", NO_MMAP)}
+            load.append(_load_average())
+    payload["load_average"] = [load[0], load[-1]]
+    payload["load_average_per_phase"] = load
+    payload["wall_s"] = round(time.time() - started, 1)
+    write_json(args.out / "latency.json", payload)
+    write_report(payload, args.out)
+    _log(f"wrote {args.out / 'latency.json'} and {args.out / 'latency.md'} in {payload['wall_s']:.0f} s")
+    if payload["scaling"] is not None:
+        for key, name in (("scaling", "default allocator"), ("scaling_allocator_check", "allocator check")):
+            if payload.get(key):
+                slope, passed = scaling_verdict(payload[key])
+                verdict = "PASS" if passed else "FAIL"
+                _log(f"fine-stage log-log slope, {name}: {slope:.2f} (target <= {SLOPE_TARGET}): {verdict}")
+
+
+if __name__ == "__main__":
+    main()

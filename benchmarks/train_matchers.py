@@ -1,0 +1,182 @@
+"""Trains and tests the matcher presets on one budget and records the results.
+
+    python benchmarks/train_matchers.py --dataset synthetic --budget bench_synthetic --seeds 0 1
+    python benchmarks/train_matchers.py --tables-only
+
+Each (dataset, budget, preset, seed) is one `dmm-align train` run in its own folder under
+benchmarks/runs/. Its val and test metrics are appended to benchmarks/results/train_records.json (a run
+already recorded is skipped, so the script can be resumed or extended over several sittings), and the
+tables in benchmarks/README.md are regenerated from all records. The budget is an experiment config
+(conf/experiment/<budget>.yaml): steps, pair caps and RANSAC iterations, the same for every preset.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+from typing import Any
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import git_commit, machine_info, markdown_table, write_json  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+RECORDS = ROOT / "benchmarks" / "results" / "train_records.json"
+README = ROOT / "benchmarks" / "README.md"
+PRESETS = ["matr_baseline", "strict_ds", "partial_ds", "partial_ds_dustbin", "chance"]
+METRICS = ("IR", "FMR", "RR", "PIR")
+
+
+def load_records() -> list[dict[str, Any]]:
+    return json.loads(RECORDS.read_text()) if RECORDS.is_file() else []
+
+
+def _key(record: dict[str, Any]) -> tuple:
+    return (record["dataset"], record["budget"], record["preset"], record["seed"], record["split"])
+
+
+def _run_dir(dataset: str, budget: str, preset: str, seed: int) -> Path:
+    return ROOT / "benchmarks" / "runs" / dataset / budget / f"{preset}-s{seed}"
+
+
+def run_one(dataset: str, budget: str, preset: str, seed: int, threads: int, extra: list[str]) -> list[dict[str, Any]]:
+    """Trains one preset (resuming an interrupted run in the same folder) and returns its records."""
+    run_dir = _run_dir(dataset, budget, preset, seed)
+    command = [
+        str(ROOT / ".venv" / "bin" / "dmm-align"), "train", f"data={dataset}", f"model={preset}", f"seed={seed}",
+        f"experiment={budget}", "logger=csv", f"hydra.run.dir={run_dir}", "trainer.enable_progress_bar=false",
+        "data.progress=false", *extra,
+    ]
+    env = {**os.environ, "OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads), "WANDB_MODE": "offline"}
+    run_dir.mkdir(parents=True, exist_ok=True)
+    started = time.perf_counter()
+    with (run_dir / "benchmark.log").open("w") as log:
+        result = subprocess.run(command, env=env, stdout=log, stderr=subprocess.STDOUT, cwd=ROOT)
+    wall = time.perf_counter() - started
+    if result.returncode != 0:
+        print(f"FAILED {preset} seed {seed} (exit {result.returncode}); see {run_dir / 'benchmark.log'}", flush=True)
+        return []
+    config = (run_dir / "config.yaml").read_text()
+    steps = next((int(line.split(":")[1]) for line in config.splitlines() if line.strip().startswith("max_steps:")), -1)
+    records = []
+    for split, name in (("val", "metrics_val.json"), ("test", "metrics.json")):
+        metrics = json.loads((run_dir / name).read_text())
+        records.append(
+            {
+                "dataset": dataset, "split": split, "preset": preset, "seed": seed, "budget": budget,
+                "steps": steps, "wall_s": round(wall, 1), "machine": machine_info(), "git_commit": git_commit(),
+                "run_dir": str(run_dir.relative_to(ROOT)), "command": " ".join(command[1:]),
+                **{m: metrics["overall"][m] for m in METRICS},
+                "num_pairs": metrics["num_pairs"], "per_scene": metrics["per_scene"],
+            }
+        )
+    print(f"done {dataset}/{budget} {preset} seed {seed} in {wall:.0f} s: "
+          + ", ".join(f"test {m} {records[1][m]}" for m in METRICS), flush=True)
+    return records
+
+
+def _percent(value: float | None) -> str:
+    return "-" if value is None else f"{100 * value:.1f}"
+
+
+def _cell(values: list[float | None]) -> str:
+    known = [v for v in values if v is not None]
+    if not known:
+        return "-"
+    mean = sum(known) / len(known)
+    return f"{100 * mean:.1f} ({' / '.join(_percent(v) for v in values)})"
+
+
+def tables(records: list[dict[str, Any]]) -> str:
+    """The Markdown tables of every (dataset, budget), presets as rows, seeds aggregated."""
+    sections = []
+    groups = sorted({(r["dataset"], r["budget"]) for r in records})
+    for dataset, budget in groups:
+        rows_of = [r for r in records if r["dataset"] == dataset and r["budget"] == budget]
+        seeds = sorted({r["seed"] for r in rows_of})
+        sample = rows_of[0]
+        lines = [
+            f"### {dataset}, budget `{budget}` ({sample['steps']} steps)",
+            "",
+            f"Metrics in percent: mean over seeds {seeds} (per seed in parentheses). Command of each run: "
+            f"`dmm-align {sample['command'].replace(str(sample['seed']), '<seed>', 0)}` "
+            f"(see `{RECORDS.relative_to(ROOT)}`). Machine: {sample['machine']}.",
+            "",
+        ]
+        chance = {(r["split"], r["seed"]): r for r in rows_of if r["preset"] == "chance"}
+        for split in ("val", "test"):
+            headers = ["preset", *METRICS, "wall (s)", f"> 3x chance IR & FMR, every seed"]
+            table_rows = []
+            for preset in [p for p in PRESETS if any(r["preset"] == p for r in rows_of)]:
+                runs = {r["seed"]: r for r in rows_of if r["preset"] == preset and r["split"] == split}
+                if not runs:
+                    continue
+                values = {m: [runs[s][m] if s in runs else None for s in seeds] for m in METRICS}
+                verdict = "-"
+                if preset != "chance" and all((split, s) in chance for s in runs):
+                    verdict = "yes" if all(
+                        runs[s][m] > 3 * chance[(split, s)][m] for s in runs for m in ("IR", "FMR")
+                    ) else "no"
+                walls = [runs[s]["wall_s"] for s in runs]
+                table_rows.append([preset, *(_cell(values[m]) for m in METRICS), f"{sum(walls) / len(walls):.0f}", verdict])
+            lines += [f"**{split}** ({runs[next(iter(runs))]['num_pairs']} pairs)", "", markdown_table(headers, table_rows), ""]
+        sections.append("\n".join(lines))
+    return "\n".join(sections)
+
+
+def write_readme(records: list[dict[str, Any]]) -> None:
+    latency = ROOT / "benchmarks" / "results" / "latency.md"
+    text = [
+        "# Benchmarks",
+        "",
+        "Generated by the scripts in this folder from the records in `results/`; do not edit by hand.",
+        "",
+        "## Matchers trained from scratch on one CPU budget",
+        "",
+        "`python benchmarks/train_matchers.py --dataset <dataset> --budget <experiment> --seeds 0 1` trains",
+        "every preset on the budget of `conf/experiment/<experiment>.yaml` and appends the results.",
+        "`chance` is the same pipeline (trained coarse stage) with a random point of the patch for every pixel.",
+        "",
+        tables(records) if records else "(no records yet)",
+        "",
+    ]
+    if latency.is_file():
+        text += ["## Inference latency, memory and scaling", "", latency.read_text().strip(), ""]
+    README.write_text("\n".join(text))
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--dataset", default="synthetic", help="data config option (synthetic, redkitchen, ...)")
+    parser.add_argument("--budget", default="bench_synthetic", help="experiment config with the training budget")
+    parser.add_argument("--presets", nargs="+", default=PRESETS, help="model presets to train")
+    parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1])
+    parser.add_argument("--jobs", type=int, default=2, help="runs at once")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads per run")
+    parser.add_argument("--tables-only", action="store_true", help="only regenerate benchmarks/README.md")
+    parser.add_argument("overrides", nargs="*", help="extra Hydra overrides for every run")
+    args = parser.parse_args()
+    records = load_records()
+    if not args.tables_only:
+        done = {_key(r) for r in records}
+        todo = [(p, s) for s in args.seeds for p in args.presets
+                if (args.dataset, args.budget, p, s, "test") not in done]
+        print(f"{len(todo)} run(s) to do, {args.jobs} at a time", flush=True)
+        with ThreadPoolExecutor(max_workers=args.jobs) as pool:
+            futures = [pool.submit(run_one, args.dataset, args.budget, p, s, args.threads, args.overrides) for p, s in todo]
+            for future in futures:
+                new = future.result()
+                records = [r for r in load_records() if _key(r) not in {_key(n) for n in new}] + new
+                write_json(RECORDS, records)
+    write_readme(records)
+    print(f"wrote {README.relative_to(ROOT)}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

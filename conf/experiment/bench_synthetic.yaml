@@ -1,0 +1,20 @@
+# @package _global_
+# The CPU budget of benchmarks/train_matchers.py on the synthetic benchmark: the same for every preset.
+defaults:
+  - override /trainer: cpu
+
+trainer:
+  max_steps: 600
+  max_epochs: 100
+  # no validation during training; the final weights are validated when training stops
+  check_val_every_n_epoch: null
+  val_check_interval: 1000000
+  log_every_n_steps: 20
+model:
+  optimizer:
+    lr: 1.0e-3
+data:
+  max_pairs:
+    val: 24
+    test: 48
+test_ransac_iterations: 50000

@@ -1,0 +1,404 @@
+"""Fine formulations: marginals, stability, gradients, losses, mutual top-k, extraction and candidates."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from torch.func import functional_call
+
+from dmm_align.models.matching.formulations import (
+    FineAssignment,
+    FineFormulation,
+    MutualTopK,
+    PartialDS,
+    PartialDSDustbin,
+    RandomAssignment,
+    StrictDS,
+    extract_matches,
+    topk_candidates,
+)
+
+SINKHORN = {
+    "strict": lambda: StrictDS(iterations=100),
+    "partial": lambda: PartialDS(iterations=100),
+    "dustbin": lambda: PartialDSDustbin(iterations=100),
+}
+ALL = {**SINKHORN, "mutual_topk": lambda: MutualTopK(k=1, threshold=0.75)}
+
+
+def _masks(num_pairs: int, m: int, n: int, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
+    """Random padding masks: pair 0 fully real, pair 1 fully padded, the others random (>= 2 real each)."""
+    gen = torch.Generator().manual_seed(seed)
+    row_mask = torch.rand(num_pairs, m, generator=gen) > 0.3
+    col_mask = torch.rand(num_pairs, n, generator=gen) > 0.3
+    row_mask[:, :2] = True
+    col_mask[:, :2] = True
+    row_mask[0], col_mask[0] = True, True
+    row_mask[1], col_mask[1] = False, False
+    return row_mask, col_mask
+
+
+def _ground_truth(
+    row_mask: torch.Tensor, col_mask: torch.Tensor, seed: int = 0
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """A random one-to-one GT per pair, leaving some real rows and columns unmatched."""
+    gen = torch.Generator().manual_seed(seed)
+    num_pairs, m = row_mask.shape
+    n = col_mask.shape[1]
+    gt_col = torch.full((num_pairs, m), n, dtype=torch.long)
+    gt_row = torch.full((num_pairs, n), m, dtype=torch.long)
+    for p in range(num_pairs):
+        rows = torch.nonzero(row_mask[p]).flatten()
+        cols = torch.nonzero(col_mask[p]).flatten()
+        rows = rows[torch.randperm(len(rows), generator=gen)]
+        cols = cols[torch.randperm(len(cols), generator=gen)]
+        count = max(min(len(rows), len(cols)) - 1, 0)
+        gt_col[p, rows[:count]] = cols[:count]
+        gt_row[p, cols[:count]] = rows[:count]
+    return gt_col, gt_row
+
+
+def _inner_sums(out: FineAssignment) -> tuple[torch.Tensor, torch.Tensor]:
+    inner = out.log_assignment[:, : out.num_rows, : out.num_cols].exp()
+    return inner.sum(2), inner.sum(1)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# marginals
+
+
+@pytest.mark.parametrize("shape", [(10, 6), (6, 9), (7, 7)])
+def test_strict_ds_marginals(shape: tuple[int, int]) -> None:
+    m, n = shape
+    row_mask, col_mask = _masks(5, m, n)
+    scores = torch.randn(5, m, n, generator=torch.Generator().manual_seed(1)) * 2
+    out = StrictDS(iterations=100)(scores, row_mask, col_mask)
+    row_sum, col_sum = _inner_sums(out)
+    rows_real, cols_real = row_mask.sum(1, keepdim=True).float(), col_mask.sum(1, keepdim=True).float()
+    mass = torch.minimum(rows_real, cols_real)
+    want_row = (mass / rows_real.clamp_min(1)).expand_as(row_sum)
+    want_col = (mass / cols_real.clamp_min(1)).expand_as(col_sum)
+    torch.testing.assert_close(row_sum[row_mask], want_row[row_mask], atol=1e-3, rtol=0)
+    torch.testing.assert_close(col_sum[col_mask], want_col[col_mask], atol=1e-3, rtol=0)
+    # the smaller side of a real block is a proper distribution per element
+    smaller = row_sum[0] if m <= n else col_sum[0]
+    torch.testing.assert_close(smaller, torch.ones_like(smaller), atol=1e-3, rtol=0)
+    assert (out.weights[~out.entry_mask] == 0).all()
+
+
+def test_partial_ds_marginals_at_most_one() -> None:
+    row_mask, col_mask = _masks(6, 9, 7)
+    scores = torch.randn(6, 9, 7, generator=torch.Generator().manual_seed(2)) * 3 + 1  # many rows saturate
+    out = PartialDS(iterations=100)(scores, row_mask, col_mask)
+    row_sum, col_sum = _inner_sums(out)
+    assert row_sum.max() <= 1 + 1e-4 and col_sum.max() <= 1 + 1e-4
+    assert row_sum[row_mask].max() > 0.99  # the constraint is active somewhere, not trivially met
+    # without a dustbin the last column / row hold the unmatched mass, the corner is empty
+    unmatched = out.row_dustbin.exp()
+    expected = (1 - row_sum).clamp_min(1e-6)
+    torch.testing.assert_close(unmatched[row_mask], expected[row_mask], atol=1e-5, rtol=0)
+    assert torch.isneginf(out.log_assignment[:, -1, -1]).all()
+
+
+def test_partial_ds_low_scores_leave_rows_unmatched() -> None:
+    row_mask = torch.ones(1, 4, dtype=torch.bool)
+    col_mask = torch.ones(1, 3, dtype=torch.bool)
+    out = PartialDS(iterations=10)(torch.full((1, 4, 3), -6.0), row_mask, col_mask)
+    assert out.weights.sum(2).max() < 0.01
+    assert out.row_dustbin.exp().min() > 0.99
+
+
+def test_dustbin_marginals() -> None:
+    row_mask, col_mask = _masks(6, 9, 7)
+    scores = torch.randn(6, 9, 7, generator=torch.Generator().manual_seed(3)) * 2
+    out = PartialDSDustbin(iterations=100)(scores, row_mask, col_mask)
+    row_sum, col_sum = _inner_sums(out)
+    row_total = row_sum + out.row_dustbin.exp()
+    col_total = col_sum + out.col_dustbin.exp()
+    torch.testing.assert_close(row_total[row_mask], torch.ones_like(row_total[row_mask]), atol=1e-3, rtol=0)
+    torch.testing.assert_close(col_total[col_mask], torch.ones_like(col_total[col_mask]), atol=1e-3, rtol=0)
+    assert torch.isneginf(out.row_dustbin[~row_mask]).all()
+    assert torch.isneginf(out.col_dustbin[~col_mask]).all()
+
+
+# ----------------------------------------------------------------------------------------------------------
+# stability
+
+
+def _check_finite(out: FineAssignment) -> None:
+    la = out.log_assignment
+    assert not torch.isnan(la).any() and not torch.isposinf(la).any()
+    assert torch.isfinite(out.weights).all()
+    assert (out.weights >= 0).all() and (out.weights <= 1 + 1e-4).all()
+    assert (out.weights[~out.entry_mask] == 0).all()
+    assert torch.isneginf(la[:, : out.num_rows][~out.row_mask]).all()
+    assert torch.isneginf(la[:, :, : out.num_cols].transpose(1, 2)[~out.col_mask]).all()
+
+
+@pytest.mark.parametrize("name", list(ALL))
+def test_large_logits_finite_outputs_and_gradients(name: str) -> None:
+    formulation: FineFormulation = ALL[name]()
+    row_mask, col_mask = _masks(4, 8, 6)
+    gt_col, gt_row = _ground_truth(row_mask, col_mask)
+    scores = (torch.randn(4, 8, 6, generator=torch.Generator().manual_seed(4)) * 1e4).requires_grad_()
+    out = formulation(scores, row_mask, col_mask)
+    _check_finite(out)
+    if name != "mutual_topk":  # Sinkhorn outputs are finite on every real entry
+        assert torch.isfinite(out.log_assignment[:, :-1, :-1][out.entry_mask]).all()
+    loss = formulation.loss(out, gt_col, gt_row)
+    assert torch.isfinite(loss)
+    inner = torch.where(out.entry_mask, out.log_assignment[:, :-1, :-1], 0)
+    (loss + out.weights.sum() + inner.sum()).backward()
+    assert torch.isfinite(scores.grad).all()
+    if isinstance(formulation, PartialDSDustbin):
+        assert torch.isfinite(formulation.alpha.grad)
+
+
+@pytest.mark.parametrize("name", list(ALL))
+def test_fully_padded_patch(name: str) -> None:
+    formulation: FineFormulation = ALL[name]()
+    row_mask = torch.zeros(2, 5, dtype=torch.bool)
+    col_mask = torch.zeros(2, 4, dtype=torch.bool)
+    row_mask[0, :3] = True
+    col_mask[0, :2] = True
+    scores = torch.rand(2, 5, 4, requires_grad=True)
+    out = formulation(scores, row_mask, col_mask)
+    _check_finite(out)
+    assert (out.weights[1] == 0).all()
+    gt_col = torch.full((2, 5), 4)
+    gt_row = torch.full((2, 4), 5)
+    gt_col[0, 0], gt_row[0, 0] = 0, 0
+    loss = formulation.loss(out, gt_col, gt_row)
+    loss.backward()
+    assert torch.isfinite(loss) and torch.isfinite(scores.grad).all()
+    row, col, patch, weight = extract_matches(out, 0.0)
+    assert (patch == 0).all()
+
+
+# ----------------------------------------------------------------------------------------------------------
+# gradients
+
+
+@pytest.mark.parametrize("name", list(SINKHORN))
+def test_gradcheck(name: str) -> None:
+    torch.manual_seed(5)
+    formulation = {
+        "strict": lambda: StrictDS(iterations=15),
+        "partial": lambda: PartialDS(iterations=15),
+        "dustbin": lambda: PartialDSDustbin(iterations=15, init_alpha=0.5),
+    }[name]().double()
+    row_mask = torch.tensor([[True, True, True, True, False], [True, True, True, False, False]])
+    col_mask = torch.tensor([[True, True, True, False], [True, True, False, False]])
+    gt_col = torch.tensor([[1, 4, 0, 4, 4], [4, 0, 4, 4, 4]])
+    gt_row = torch.tensor([[2, 0, 5, 5], [1, 5, 5, 5]])
+    scores = torch.randn(2, 5, 4, dtype=torch.float64, requires_grad=True)
+    alpha = torch.tensor(0.5, dtype=torch.float64, requires_grad=True)
+
+    def run(scores: torch.Tensor, alpha: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        params = {"alpha": alpha} if name == "dustbin" else {}
+        out = functional_call(formulation, params, (scores, row_mask, col_mask))
+        la = out.log_assignment
+        finite = torch.where(torch.isfinite(la), la, 0.0)
+        return out.weights, finite, formulation.loss(out, gt_col, gt_row)
+
+    assert torch.autograd.gradcheck(run, (scores, alpha), eps=1e-6, atol=1e-5)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# losses
+
+
+@pytest.mark.parametrize("name", list(SINKHORN))
+def test_sinkhorn_losses_train_toward_ground_truth(name: str) -> None:
+    torch.manual_seed(6)
+    formulation = {
+        "strict": lambda: StrictDS(iterations=30),
+        "partial": lambda: PartialDS(iterations=30),
+        "dustbin": lambda: PartialDSDustbin(iterations=30),
+    }[name]()
+    row_mask, col_mask = _masks(4, 8, 6, seed=6)
+    row_mask[1, :3], col_mask[1, :3] = True, True  # give the padded pair a small real block too
+    gt_col, gt_row = _ground_truth(row_mask, col_mask, seed=6)
+    scores = torch.nn.Parameter(0.1 * torch.randn(4, 8, 6))
+    optimizer = torch.optim.Adam([scores, *formulation.parameters()], lr=0.2)
+    first = None
+    for _ in range(60):
+        loss = formulation.loss(formulation(scores, row_mask, col_mask), gt_col, gt_row)
+        first = loss.item() if first is None else first
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    with torch.no_grad():
+        out = formulation(scores, row_mask, col_mask)
+        final = float(formulation.loss(out, gt_col, gt_row))
+    assert final < 0.5 * first
+    matched = row_mask & (gt_col < 6)
+    best = out.log_assignment[:, :8, :6].argmax(2)
+    assert (best[matched] == gt_col[matched]).all()
+    row, col, patch, _ = extract_matches(out, 0.3)
+    extracted = set(zip(patch.tolist(), row.tolist(), col.tolist()))
+    assert {(p, i, int(gt_col[p, i])) for p, i in matched.nonzero().tolist()} <= extracted
+    if name == "dustbin":  # GT-unmatched rows go to the dustbin (PartialDS: see its docstring)
+        assert len(extracted) == int(matched.sum())
+
+
+def test_mutual_topk_circle_loss_trains_features() -> None:
+    torch.manual_seed(7)
+    formulation = MutualTopK(k=1, threshold=0.75)
+    row_mask, col_mask = _masks(3, 8, 6, seed=7)
+    row_mask[1, :4], col_mask[1, :4] = True, True
+    gt_col, gt_row = _ground_truth(row_mask, col_mask, seed=7)
+    img = torch.nn.Parameter(torch.randn(3, 8, 16))
+    pcd = torch.nn.Parameter(torch.randn(3, 6, 16))
+    optimizer = torch.optim.Adam([img, pcd], lr=0.05)
+
+    def cosine() -> torch.Tensor:
+        unit = torch.nn.functional.normalize
+        return unit(img, dim=-1) @ unit(pcd, dim=-1).transpose(1, 2)
+
+    first = None
+    for _ in range(150):
+        loss = formulation.loss(formulation(cosine(), row_mask, col_mask), gt_col, gt_row)
+        first = loss.item() if first is None else first
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    with torch.no_grad():
+        out = formulation(cosine(), row_mask, col_mask)
+        final = float(formulation.loss(out, gt_col, gt_row))
+    assert final < 0.5 * first
+    row, col, patch, _ = extract_matches(out, 0.75)
+    matched = row_mask & (gt_col < 6)
+    assert (gt_col[patch, row] == col).all() and len(row) == int(matched.sum())
+
+
+def test_loss_rejects_inconsistent_ground_truth() -> None:
+    row_mask = torch.ones(1, 3, dtype=torch.bool)
+    col_mask = torch.tensor([[True, True, False]])
+    out = StrictDS(iterations=5)(torch.randn(1, 3, 3), row_mask, col_mask)
+    with pytest.raises(ValueError, match="fine GT"):
+        StrictDS().loss(out, torch.tensor([[2, 3, 3]]), torch.tensor([[3, 3, 3]]))  # row 0 -> padded column
+    with pytest.raises(ValueError, match="fine GT"):
+        StrictDS().loss(out, torch.tensor([[-1, 3, 3]]), torch.tensor([[3, 3, 3]]))
+
+
+# ----------------------------------------------------------------------------------------------------------
+# mutual top-k
+
+
+def _hand_built() -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    cosine = torch.tensor(
+        [
+            [0.90, 0.80, 0.10, 0.00, 0.99],
+            [0.85, 0.70, 0.20, 0.10, 0.99],
+            [0.10, 0.20, 0.76, 0.74, 0.99],
+        ]
+    )[None]
+    row_mask = torch.ones(1, 3, dtype=torch.bool)
+    col_mask = torch.tensor([[True, True, True, True, False]])  # the padded column would win everything
+    return cosine, row_mask, col_mask
+
+
+@pytest.mark.parametrize(
+    ("k", "threshold", "expected"),
+    [
+        (1, 0.75, {(0, 0), (2, 2)}),
+        (1, 0.80, {(0, 0)}),
+        (1, 0.90, {(0, 0)}),  # cos == threshold is kept
+        (2, 0.75, {(0, 0), (0, 1), (1, 0), (2, 2)}),
+        (2, 0.50, {(0, 0), (0, 1), (1, 0), (1, 1), (2, 2), (2, 3)}),
+    ],
+)
+def test_mutual_topk_hand_built(k: int, threshold: float, expected: set[tuple[int, int]]) -> None:
+    cosine, row_mask, col_mask = _hand_built()
+    out = MutualTopK(k=k, threshold=threshold)(cosine, row_mask, col_mask)
+    pairs = {tuple(ij) for ij in torch.nonzero(out.weights[0] > 0).tolist()}
+    assert pairs == expected
+    for i, j in expected:
+        assert out.weights[0, i, j] == cosine[0, i, j]
+    assert torch.isneginf(out.log_assignment[0, :, 4]).all()
+    expected_unmatched = (1 - out.weights[0].sum(1)).clamp_min(1e-6)
+    torch.testing.assert_close(out.row_dustbin[0].exp(), expected_unmatched)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# extraction and candidates
+
+
+def _assignment(weights: torch.Tensor, row_mask: torch.Tensor, col_mask: torch.Tensor, dustbin: torch.Tensor,
+                has_dustbin: bool) -> FineAssignment:
+    """A hand-built assignment following the convention: padded = -inf, last column = row dustbin mass."""
+    num_pairs, m, n = weights.shape
+    la = torch.full((num_pairs, m + 1, n + 1), float("-inf"))
+    entry = row_mask[:, :, None] & col_mask[:, None, :]
+    la[:, :m, :n] = torch.where(entry, weights.log(), float("-inf"))
+    la[:, :m, n] = torch.where(row_mask, dustbin.log(), float("-inf"))
+    return FineAssignment(la, torch.where(entry, weights, 0.0), row_mask, col_mask, has_dustbin)
+
+
+def test_extract_matches_rules() -> None:
+    weights = torch.tensor(
+        [
+            [0.60, 0.10, 0.05, 0.90],  # best real entry col 0 (col 3 is padded)
+            [0.20, 0.15, 0.10, 0.00],  # best 0.20 < threshold 0.3
+            [0.10, 0.40, 0.05, 0.00],  # best 0.40, but its dustbin mass is 0.45
+            [0.95, 0.95, 0.95, 0.95],  # padded row
+        ]
+    )[None]
+    dustbin = torch.tensor([[0.25, 0.55, 0.45, 0.0]])
+    row_mask = torch.tensor([[True, True, True, False]])
+    col_mask = torch.tensor([[True, True, True, False]])
+    row, col, patch, weight = extract_matches(_assignment(weights, row_mask, col_mask, dustbin, True), 0.3)
+    assert row.tolist() == [0] and col.tolist() == [0] and patch.tolist() == [0]
+    torch.testing.assert_close(weight, torch.tensor([0.60]))
+    # without a dustbin the unmatched mass does not veto: row 2 is kept
+    row, col, patch, weight = extract_matches(_assignment(weights, row_mask, col_mask, dustbin, False), 0.3)
+    assert row.tolist() == [0, 2] and col.tolist() == [0, 1]
+
+
+def test_extract_matches_on_formulation_output() -> None:
+    scores = torch.full((2, 4, 3), -2.0)
+    scores[0, [0, 1, 2], [2, 0, 1]] = 8.0
+    scores[1, 0, 0] = 8.0
+    row_mask = torch.tensor([[True, True, True, True], [True, True, False, False]])
+    col_mask = torch.tensor([[True, True, True], [True, True, False]])
+    out = PartialDSDustbin(iterations=50, init_alpha=0.0)(scores, row_mask, col_mask)
+    row, col, patch, weight = extract_matches(out, 0.5)
+    found = sorted(zip(patch.tolist(), row.tolist(), col.tolist()))
+    assert found == [(0, 0, 2), (0, 1, 0), (0, 2, 1), (1, 0, 0)]
+    assert (weight > 0.9).all()
+
+
+def test_topk_candidates() -> None:
+    row_mask, col_mask = _masks(3, 6, 5, seed=8)
+    col_mask[2] = torch.tensor([True, True, False, False, False])
+    scores = torch.randn(3, 6, 5, generator=torch.Generator().manual_seed(8))
+    out = PartialDSDustbin(iterations=50)(scores, row_mask, col_mask)
+    index, logits, weights, dustbin = topk_candidates(out, scores, 3)
+    assert index.shape == logits.shape == weights.shape == (3, 6, 3) and dustbin.shape == (3, 6)
+    # best first, weights and logits read from the assignment and the scores
+    assert (weights[..., :-1] >= weights[..., 1:]).all()
+    real = torch.isfinite(logits)
+    torch.testing.assert_close(logits[real], scores.gather(2, index)[real])
+    torch.testing.assert_close(weights, out.weights.gather(2, index) * real)
+    # pair 2 has 2 real columns: the third candidate is padding, as are all of the padded pair's
+    assert real[2][row_mask[2]][:, :2].all() and not real[2, :, 2].any()
+    assert not real[1].any() and (weights[1] == 0).all()
+    torch.testing.assert_close(dustbin[row_mask], out.row_dustbin.exp()[row_mask])
+    assert (dustbin[~row_mask] == 0).all()
+    # k above n pads as well
+    index, logits, weights, dustbin = topk_candidates(out, scores, 7)
+    assert index.shape == (3, 6, 7) and torch.isneginf(logits[..., 5:]).all()
+
+
+def test_random_assignment_is_one_real_column_per_row() -> None:
+    row_mask, col_mask = _masks(4, 6, 5, seed=9)
+    scores = torch.zeros(4, 6, 5)
+    first = RandomAssignment(seed=3)(scores, row_mask, col_mask)
+    again = RandomAssignment(seed=3)(scores, row_mask, col_mask)
+    assert torch.equal(first.weights, again.weights)
+    has_col = row_mask & col_mask.any(1, keepdim=True)
+    torch.testing.assert_close(first.weights.sum(2), has_col.float())
+    assert (first.weights[~first.entry_mask] == 0).all()
+    row, col, patch, weight = extract_matches(first, 0.0)
+    assert len(row) == int(has_col.sum()) and (weight == 1).all()

@@ -1,0 +1,160 @@
+"""The learned coarse-to-fine matcher: patches, ground truth, coarse stage, the full forward at both
+scales, and a short training run whose loss goes down."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from dmm_align.config import compose
+from dmm_align.geometry import apply_transform, backproject, pixel_grid, project
+from dmm_align.models.features import ImageFeatures
+from dmm_align.models.matching.coarse import CoarseMatching, overlap_circle_loss
+from dmm_align.models.matching.matchers import FineMatches
+from dmm_align.models.matching.patches import image_patches, local_ground_truth, network_to_original
+from dmm_align.tasks import build_model
+from dmm_align.types import PairBatch
+
+
+def plane_batch(height: int, width: int, num_points: int = 3000, seed: int = 0) -> PairBatch:
+    """A textured slanted plane seen by a 640x480 camera, the cloud being its lifted depth."""
+    generator = torch.Generator().manual_seed(seed)
+    intrinsics = torch.tensor([[585.0, 0, 320], [0, 585.0, 240], [0, 0, 1]])
+    pixels = pixel_grid(480, 640)
+    depth = (2.0 + 0.002 * pixels[:, 0]).reshape(480, 640)
+    chosen = torch.randperm(pixels.shape[0], generator=generator)[:num_points]
+    points = backproject(pixels[chosen], depth.reshape(-1)[chosen], intrinsics)
+    image = torch.rand(1, 1, height, width, generator=generator) - 0.5
+    return PairBatch(
+        image=image, depth=depth[None], intrinsics=intrinsics[None],
+        image_scale=torch.tensor([[width / 640, height / 480]]), points=points, lengths=torch.tensor([num_points]),
+        cloud_to_image=torch.eye(4)[None], scene=["plane"], pair_id=["plane/0"], overlap=torch.ones(1),
+    )
+
+
+def _model(scale: str, preset: str = "matr_baseline"):
+    cfg = compose("train", [f"model={preset}", f"scale={scale}", "logger=none", "paths.run_dir=/tmp/unused"])
+    return build_model(cfg), cfg
+
+
+def test_image_patches_cover_the_fine_map() -> None:
+    feats = ImageFeatures(torch.zeros(1, 8, 30, 40), torch.zeros(1, 8, 120, 160), stride_c=8, stride_f=2)
+    patches = image_patches(feats, (240, 320), patch_size=16)
+    assert patches.grid == (15, 20)
+    assert patches.fine_index.shape == (300, 64)
+    assert torch.equal(patches.fine_index.flatten().sort().values, torch.arange(120 * 160))
+    first = patches.pixels_net[patches.fine_index[0]]
+    assert first.min() == 0 and first.max() == 14
+
+
+def test_network_to_original_inverts_the_resize() -> None:
+    scale = torch.tensor([0.5, 0.5])
+    assert torch.allclose(network_to_original(torch.tensor([[0.0, 0.0]]), scale), torch.tensor([[0.5, 0.5]]))
+
+
+def test_local_ground_truth_is_mutual_and_thresholded() -> None:
+    pixel_points = torch.tensor([[[0.0, 0, 2], [0.1, 0, 2], [0.5, 0, 2]]])
+    points = torch.tensor([[[0.0, 0, 2.01], [0.11, 0, 2], [0.105, 0, 2]]])
+    pixels = torch.tensor([[[10.0, 10], [40, 10], [200, 10]]])
+    projected = torch.tensor([[[10.0, 10], [41, 10], [40, 10]]])
+    gt_col, gt_row = local_ground_truth(
+        pixels, pixel_points, torch.ones(1, 3, dtype=torch.bool), points, projected, torch.ones(1, 3, dtype=torch.bool)
+    )
+    assert gt_col.tolist() == [[0, 2, 3]]  # row 2 is too far: dustbin (n = 3)
+    assert gt_row.tolist() == [[0, 3, 1]]  # column 1 loses to column 2 for row 1
+
+
+def test_coarse_selection_is_mutual_with_fallback() -> None:
+    coarse = CoarseMatching(8, 8, hidden_dim=16, num_heads=2, num_blocks=1, topk=1, threshold=0.5, fallback_pairs=2)
+    similarity = torch.tensor([[0.9, 0.1], [0.8, 0.2], [0.0, 0.95]])
+    img_patch, node = coarse.select(similarity, torch.ones(2, dtype=torch.bool))
+    assert sorted(zip(img_patch.tolist(), node.tolist())) == [(0, 0), (2, 1)]
+    coarse.fallback_pairs = 3
+    img_patch, node = coarse.select(similarity, torch.ones(2, dtype=torch.bool))
+    assert len(node) == 3
+
+
+def test_circle_loss_pulls_positives_together() -> None:
+    similarity = torch.full((4, 3), 0.5, requires_grad=True)
+    loss = overlap_circle_loss(similarity, torch.tensor([0, 1]), torch.tensor([0, 1]), torch.tensor([0.8, 0.5]),
+                               torch.ones(3, dtype=torch.bool))
+    loss.backward()
+    assert torch.isfinite(loss) and similarity.grad[0, 0] < 0 and similarity.grad[0, 2] > 0
+
+
+def test_both_scales_build_the_same_module_tree() -> None:
+    cpu, _ = _model("cpu")
+    paper, _ = _model("paper")
+    cpu_params = {name: p.shape for name, p in cpu.named_parameters()}
+    paper_params = {name: p.shape for name, p in paper.named_parameters()}
+    assert cpu_params.keys() == paper_params.keys()
+    assert [type(m).__name__ for m in cpu.modules()] == [type(m).__name__ for m in paper.modules()]
+    assert sum(p.numel() for p in paper.parameters()) > 10 * sum(p.numel() for p in cpu.parameters())
+
+
+@pytest.mark.parametrize("scale", ["cpu", pytest.param("paper", marks=pytest.mark.slow)])
+def test_forward_at_each_scale(scale: str) -> None:
+    model, cfg = _model(scale)
+    batch = plane_batch(cfg.scale.image_height, cfg.scale.image_width, num_points=4000)
+    model.train()
+    out = model.model_step(batch, "train")
+    fine = out.matching.fine
+    assert isinstance(fine, FineMatches)
+    num_pairs, rows, cols = fine.scores.shape
+    assert rows == (cfg.scale.patch_size // cfg.scale.fine_stride) ** 2 and cols == cfg.scale.patch_points
+    assert fine.topk_index.shape == (num_pairs, rows, 4) and fine.dustbin.shape == (num_pairs, rows)
+    assert bool((fine.gt_col < cols).any()), "a plane seen head-on must have GT fine matches"
+    assert set(out.matching.losses) == {"coarse", "fine"}
+    out.loss.backward()
+    for component in (model.image_backbone, model.point_backbone, model.matching.coarse):
+        grads = [p.grad for p in component.parameters() if p.grad is not None]
+        assert grads and all(torch.isfinite(g).all() for g in grads)
+
+
+@pytest.mark.parametrize("preset", ["matr_baseline", "strict_ds", "partial_ds", "partial_ds_dustbin", "chance"])
+def test_eval_forward_gives_correspondences_in_original_pixels(preset: str) -> None:
+    model, cfg = _model("cpu", preset)
+    model.eval()
+    model.matching.extraction_threshold = 0.0  # untrained features: keep every row's best entry
+    if hasattr(model.matching.formulation, "threshold"):
+        model.matching.formulation.threshold = -1.0
+    if hasattr(model.matching.formulation, "alpha"):
+        model.matching.formulation.alpha.data.fill_(-50.0)  # an untrained dustbin would win every row
+    model.pose_solver.iterations = 1000
+    batch = plane_batch(cfg.scale.image_height, cfg.scale.image_width)
+    with torch.no_grad():
+        out = model.model_step(batch, "test")
+    corr = out.matching.correspondences
+    assert len(corr) > 0
+    assert corr.pixels[:, 0].max() < 640 and corr.pixels[:, 1].max() < 480 and corr.pixels.min() >= 0
+    assert out.matching.patch_pairs is not None and out.matching.patch_pairs.is_inlier is not None
+    assert out.pose.transform.shape == (1, 4, 4)
+
+
+def test_ground_truth_correspondences_reproject() -> None:
+    """GT fine matches of the plane are true 2D-3D correspondences in original pixels."""
+    model, cfg = _model("cpu")
+    model.train()
+    batch = plane_batch(cfg.scale.image_height, cfg.scale.image_width, num_points=4000)
+    fine = model.model_step(batch, "train").matching.fine
+    pair, row = torch.nonzero(fine.gt_col < fine.scores.shape[-1], as_tuple=True)
+    points = fine.points[pair, fine.gt_col[pair, row]]
+    projected, _ = project(apply_transform(points, batch.cloud_to_image[0]), batch.intrinsics[0])
+    assert (projected - fine.pixels[pair, row]).norm(dim=-1).median() < 8.0
+
+
+@pytest.mark.slow
+def test_short_training_lowers_the_loss() -> None:
+    torch.manual_seed(0)
+    model, cfg = _model("cpu")
+    model.train()
+    batch = plane_batch(cfg.scale.image_height, cfg.scale.image_width, num_points=3000)
+    optimizer = torch.optim.Adam(model.parameters(), lr=1e-3)
+    losses = []
+    for _ in range(12):
+        optimizer.zero_grad()
+        loss = model.model_step(batch, "train").loss
+        loss.backward()
+        optimizer.step()
+        losses.append(float(loss.detach()))
+    assert sum(losses[-3:]) / 3 < 0.8 * sum(losses[:3]) / 3, losses
