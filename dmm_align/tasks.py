@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import logging
 import warnings
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -25,12 +27,17 @@ __all__ = ["train", "evaluate", "build_model", "load_model_from_checkpoint"]
 
 log = logging.getLogger(__name__)
 
-# Lightning notes that do not apply: batches are typed objects moved by the module's own hook, and
-# lightning 2.6 calls a torch pytree API that torch 2.13 deprecates.
-warnings.filterwarnings("ignore", message=".*overridden `transfer_batch_to_device`.*")
-warnings.filterwarnings("ignore", message=".*LeafSpec.*", category=FutureWarning)
-# A run resumed from a mid-epoch checkpoint restarts that epoch's shuffled order: harmless for i.i.d. pairs.
-warnings.filterwarnings("ignore", message=".*resuming from a checkpoint that ended before the epoch ended.*")
+
+@contextmanager
+def _quiet_lightning() -> Iterator[None]:
+    """Silences Lightning notes that do not apply here: batches are typed objects moved by the module's own
+    hook; lightning 2.6 calls a torch pytree API that torch 2.13 deprecates; a run resumed from a mid-epoch
+    checkpoint restarts that epoch's shuffled order, which is harmless for i.i.d. pairs."""
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=".*overridden `transfer_batch_to_device`.*")
+        warnings.filterwarnings("ignore", message=".*LeafSpec.*", category=FutureWarning)
+        warnings.filterwarnings("ignore", message=".*resuming from a checkpoint that ended before the epoch ended.*")
+        yield
 
 
 def _run_dir(cfg: DictConfig) -> Path:
@@ -129,18 +136,19 @@ def train(cfg: DictConfig) -> dict[str, Any]:
         resume = str(last)
         log.info("resuming from %s", last)
     try:
-        trainer = _trainer(cfg, callbacks, loggers, run_dir)
-        trainer.fit(model, datamodule=datamodule, ckpt_path=resume)
-        if model.last_validated_step != trainer.global_step:
-            # a run that stops on max_steps mid-epoch has not validated its final weights yet
-            trainer.validate(model, datamodule=datamodule, verbose=False)
-        if "val" in metrics.summaries:
-            write_metrics_json(run_dir / "metrics_val.json", metrics.summaries["val"], split="val")
-        if not cfg.get("test_after_fit", True):
-            return metrics.summaries.get("val", {})
-        _set_test_iterations(model, cfg.get("test_ransac_iterations"))
-        trainer.test(model, datamodule=datamodule, verbose=False)
-        return metrics.summaries["test"]
+        with _quiet_lightning():
+            trainer = _trainer(cfg, callbacks, loggers, run_dir)
+            trainer.fit(model, datamodule=datamodule, ckpt_path=resume)
+            if model.last_validated_step != trainer.global_step:
+                # a run that stops on max_steps mid-epoch has not validated its final weights yet
+                trainer.validate(model, datamodule=datamodule, verbose=False)
+            if "val" in metrics.summaries:
+                write_metrics_json(run_dir / "metrics_val.json", metrics.summaries["val"], split="val")
+            if not cfg.get("test_after_fit", True):
+                return metrics.summaries.get("val", {})
+            _set_test_iterations(model, cfg.get("test_ransac_iterations"))
+            trainer.test(model, datamodule=datamodule, verbose=False)
+            return metrics.summaries["test"]
     finally:
         _finish_loggers(loggers)
 
@@ -157,14 +165,15 @@ def evaluate(cfg: DictConfig) -> dict[str, Any]:
     metrics = _metrics_callback(callbacks)
     loggers = _loggers(cfg)
     try:
-        trainer = _trainer(cfg, callbacks, loggers, run_dir)
-        split = cfg.get("split", "test")
-        if split == "test":
-            trainer.test(model, datamodule=datamodule, verbose=False)
-            return metrics.summaries["test"]
-        if split == "val":
-            trainer.validate(model, datamodule=datamodule, verbose=False)
-            return metrics.summaries["val"]
-        raise ValueError(f"split must be 'test' or 'val', got {split!r}")
+        with _quiet_lightning():
+            trainer = _trainer(cfg, callbacks, loggers, run_dir)
+            split = cfg.get("split", "test")
+            if split == "test":
+                trainer.test(model, datamodule=datamodule, verbose=False)
+                return metrics.summaries["test"]
+            if split == "val":
+                trainer.validate(model, datamodule=datamodule, verbose=False)
+                return metrics.summaries["val"]
+            raise ValueError(f"split must be 'test' or 'val', got {split!r}")
     finally:
         _finish_loggers(loggers)

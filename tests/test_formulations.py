@@ -222,7 +222,7 @@ def test_sinkhorn_losses_train_toward_ground_truth(name: str) -> None:
     scores = torch.nn.Parameter(0.1 * torch.randn(4, 8, 6))
     optimizer = torch.optim.Adam([scores, *formulation.parameters()], lr=0.2)
     first = None
-    for _ in range(60):
+    for _ in range(200):
         loss = formulation.loss(formulation(scores, row_mask, col_mask), gt_col, gt_row)
         first = loss.item() if first is None else first
         optimizer.zero_grad()

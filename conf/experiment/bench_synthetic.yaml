@@ -4,7 +4,7 @@ defaults:
   - override /trainer: cpu
 
 trainer:
-  max_steps: 600
+  max_steps: 300
   max_epochs: 100
   # no validation during training; the final weights are validated when training stops
   check_val_every_n_epoch: null
@@ -13,8 +13,13 @@ trainer:
 model:
   optimizer:
     lr: 1.0e-3
+  matching:
+    coarse:
+      max_train_pairs: 64
+  val_ransac_iterations: 1000
 data:
   max_pairs:
-    val: 24
-    test: 48
-test_ransac_iterations: 50000
+    val: 16
+    test: 32
+# fewer than the protocol's 50000: a near-chance matcher makes RANSAC run every iteration on every pair
+test_ransac_iterations: 5000

@@ -318,11 +318,13 @@ def assignment_nll(
     unmatched_rows: bool,
     unmatched_cols: bool,
 ) -> Tensor:
-    """Mean negative log-likelihood of the GT entries of ``log_assignment``.
+    """Negative log-likelihood of the GT entries of ``log_assignment``, matched and unmatched balanced.
 
     Terms: every GT match (i, gt_col[i]) once; with ``unmatched_rows`` each GT-unmatched real row's last
     column (dustbin / unmatched mass); with ``unmatched_cols`` each GT-unmatched real column's last row.
-    The sum is divided by the number of terms (0 when there is none).
+    The loss is the mean over the match terms plus the mean over the unmatched terms (each 0 when there is
+    none): fine pixels far outnumber points, so most rows are unmatched, and a plain mean over all terms is
+    minimized by sending every row to the dustbin.
 
     Args:
         assignment: a formulation's output, (P, m + 1, n + 1) log assignment.
@@ -336,14 +338,14 @@ def assignment_nll(
     num_rows, num_cols = assignment.num_rows, assignment.num_cols
     _check_ground_truth(gt_col, gt_row, assignment.row_mask, assignment.col_mask)
     row_terms = la[:, :num_rows, :].gather(2, gt_col[:, :, None]).squeeze(2)  # (P, m)
-    use_row = assignment.row_mask & (gt_col < num_cols)
-    if unmatched_rows:
-        use_row = use_row | (assignment.row_mask & (gt_col == num_cols))
+    matched = assignment.row_mask & (gt_col < num_cols)
+    unmatched_row = assignment.row_mask & (gt_col == num_cols) & unmatched_rows
     col_terms = la[:, :, :num_cols].gather(1, gt_row[:, None, :]).squeeze(1)  # (P, n)
-    use_col = assignment.col_mask & (gt_row == num_rows) & unmatched_cols
-    total = torch.where(use_row, row_terms, 0.0).sum() + torch.where(use_col, col_terms, 0.0).sum()
-    count = use_row.sum() + use_col.sum()
-    return -total / count.clamp_min(1)
+    unmatched_col = assignment.col_mask & (gt_row == num_rows) & unmatched_cols
+    match_loss = -torch.where(matched, row_terms, 0.0).sum() / matched.sum().clamp_min(1)
+    unmatched_total = torch.where(unmatched_row, row_terms, 0.0).sum() + torch.where(unmatched_col, col_terms, 0.0).sum()
+    unmatched_loss = -unmatched_total / (unmatched_row.sum() + unmatched_col.sum()).clamp_min(1)
+    return match_loss + unmatched_loss
 
 
 def fine_circle_loss(
