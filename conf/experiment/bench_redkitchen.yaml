@@ -12,7 +12,8 @@ trainer:
   log_every_n_steps: 20
 model:
   optimizer:
-    lr: 1.0e-3
+    # the reference lr (1e-4) learns too slowly for this budget; 1e-3 collapses the coarse attention
+    lr: 2.0e-4
   matching:
     coarse:
       max_train_pairs: 64
