@@ -10,6 +10,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from dmm_align.models.matching.losses import circle_loss
+
 __all__ = ["FourierEmbedding", "AttentionBlock", "CoarseMatching", "CoarseOutput", "overlap_circle_loss"]
 
 
@@ -185,10 +187,10 @@ def overlap_circle_loss(
     log_scale: float = 24.0,
     positive_overlap: float = 0.1,
 ) -> Tensor:
-    """GeoTransformer's overlap-aware circle loss on feature distances, both directions.
+    """GeoTransformer's overlap-aware circle loss on patch descriptor distances (:func:`circle_loss`).
 
     Distances are ``sqrt(2 - 2 cos)`` of unit descriptors. Positives are GT pairs with overlap above
-    ``positive_overlap`` (weighted by sqrt(overlap)); negatives are pairs with no overlap.
+    ``positive_overlap``, weighted by sqrt(overlap); negatives are pairs with no overlap.
 
     Args:
         similarity: (M_p, N_c) cosine similarity.
@@ -198,23 +200,9 @@ def overlap_circle_loss(
     distance = torch.sqrt((2.0 - 2.0 * similarity).clamp(min=1e-8))
     overlap = torch.zeros_like(similarity)
     overlap[gt_img_patch, gt_node] = gt_overlap.to(similarity.dtype)
-    pos = (overlap > positive_overlap) & node_valid[None]
-    neg = (overlap == 0) & node_valid[None]
-    pos_scale = torch.sqrt(overlap) * pos
-    pos_weight = (distance - positive_optimal).clamp(min=0).detach() * pos_scale
-    neg_weight = (negative_optimal - distance).clamp(min=0).detach() * neg
-    pos_logits = log_scale * pos_weight * (distance - positive_margin)
-    neg_logits = log_scale * neg_weight * (negative_margin - distance)
-    big = 1e5
-    pos_logits = pos_logits.masked_fill(~pos, -big)
-    neg_logits = neg_logits.masked_fill(~neg, -big)
-    losses = []
-    for dim in (1, 0):
-        has_pos = pos.any(dim=dim) & neg.any(dim=dim)
-        if not bool(has_pos.any()):
-            continue
-        loss = F.softplus(torch.logsumexp(pos_logits, dim=dim) + torch.logsumexp(neg_logits, dim=dim)) / log_scale
-        losses.append(loss[has_pos].mean())
-    if not losses:
-        return similarity.sum() * 0.0
-    return torch.stack(losses).mean()
+    positive = (overlap > positive_overlap) & node_valid[None]
+    negative = (overlap == 0) & node_valid[None]
+    return circle_loss(
+        distance, positive, negative, torch.sqrt(overlap),
+        positive_margin, negative_margin, positive_optimal, negative_optimal, log_scale,
+    )

@@ -33,6 +33,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from dmm_align.models.matching.losses import circle_loss
+
 __all__ = [
     "FineAssignment",
     "FineFormulation",
@@ -358,12 +360,7 @@ def fine_circle_loss(
     negative_optimal: float = 1.4,
     log_scale: float = 24.0,
 ) -> Tensor:
-    """Circle loss on the squared feature distance d = 2 - 2 cos of unit features, rows and columns.
-
-    Per anchor (a row or column with at least one positive and one negative):
-    ``softplus(lse_p(s a_p (d_p - m_p)) + lse_n(s a_n (m_n - d_n))) / s`` with the detached weights
-    ``a_p = max(d_p - o_p, 0)``, ``a_n = max(o_n - d_n, 0)``; the loss is the mean over row anchors and the
-    mean over column anchors, averaged.
+    """Circle loss on the squared feature distance d = 2 - 2 cos of unit features (:func:`circle_loss`).
 
     Args:
         cosine: (P, m, n) cosine similarities.
@@ -373,18 +370,10 @@ def fine_circle_loss(
     Returns:
         A scalar (0 when there is no anchor).
     """
-    dist = 2.0 - 2.0 * cosine
-    neg_large = large_negative(cosine.dtype)
-    pos_weight = (dist - positive_optimal).clamp_min(0.0).detach()
-    neg_weight = (negative_optimal - dist).clamp_min(0.0).detach()
-    pos_logit = torch.where(positive, log_scale * pos_weight * (dist - positive_margin), neg_large)
-    neg_logit = torch.where(negative, log_scale * neg_weight * (negative_margin - dist), neg_large)
-    sides = []
-    for dim in (2, 1):
-        anchor = positive.any(dim) & negative.any(dim)
-        per_anchor = F.softplus(torch.logsumexp(pos_logit, dim) + torch.logsumexp(neg_logit, dim)) / log_scale
-        sides.append(torch.where(anchor, per_anchor, 0.0).sum() / anchor.sum().clamp_min(1))
-    return (sides[0] + sides[1]) / 2
+    return circle_loss(
+        2.0 - 2.0 * cosine, positive, negative, None,
+        positive_margin, negative_margin, positive_optimal, negative_optimal, log_scale,
+    )
 
 
 # ----------------------------------------------------------------------------------------------------------
