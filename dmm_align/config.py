@@ -7,40 +7,30 @@ misspelled key in any option file or override is an error that names the key.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
-from typing import Any
+from dataclasses import dataclass, field, fields, make_dataclass
+from typing import Any, get_type_hints
 
 from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING, DictConfig, OmegaConf
 
+from dmm_align.data.dataset import AugmentConfig
+from dmm_align.data.pairs import PairParams
 from dmm_align.paths import ABLATIONS_DIR, CONF_DIR, REPO_ROOT
 
 __all__ = ["register_schemas", "compose", "searchpath_override"]
 
 
-@dataclass
-class PairsSchema:
-    fragment_frames: int = 25
-    fragment_stride: int | None = None
-    query_window: int | None = None
-    query_stride: int = 5
-    voxel_size: float = 0.025
-    fusion_pixel_stride: int = 2
-    max_depth: float = 6.0
-    depth_scale: float = 1000.0
-    overlap_distance: float = 0.0375
-    overlap_pixel_stride: int = 2
-    min_overlap: float | None = 0.5
-    min_frustum_share: float = 0.1
-    min_fragment_points: int = 100
+def _mutable_schema(cls: type) -> type:
+    """A mutable dataclass with the fields, types and defaults of a frozen parameter dataclass, so the
+    config schema and the code it configures cannot drift apart."""
+    hints = get_type_hints(cls)
+    return make_dataclass(
+        f"{cls.__name__}Schema", [(f.name, hints[f.name], field(default=f.default)) for f in fields(cls)]
+    )
 
 
-@dataclass
-class AugmentSchema:
-    enabled: bool = True
-    max_angle: float = 0.18137993642342178
-    translation_sigma: float = 0.05773502691896258
-    point_noise: float = 0.005
+PairsSchema = _mutable_schema(PairParams)
+AugmentSchema = _mutable_schema(AugmentConfig)
 
 
 @dataclass
