@@ -1,0 +1,26 @@
+# @package _global_
+# A 3x longer budget than bench_synthetic, for one row: what more training changes.
+defaults:
+  - override /trainer: cpu
+
+trainer:
+  max_steps: 900
+  max_epochs: 100
+  # no validation during training; the final weights are validated when training stops
+  check_val_every_n_epoch: null
+  val_check_interval: 1000000
+  log_every_n_steps: 20
+model:
+  optimizer:
+    # the reference lr (1e-4) learns too slowly for this budget; 1e-3 collapses the coarse attention
+    lr: 2.0e-4
+  matching:
+    coarse:
+      max_train_pairs: 64
+  val_ransac_iterations: 1000
+data:
+  max_pairs:
+    val: 16
+    test: 32
+# fewer than the protocol's 50000: a near-chance matcher makes RANSAC run every iteration on every pair
+test_ransac_iterations: 5000
