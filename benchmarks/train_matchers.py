@@ -54,6 +54,7 @@ def run_one(dataset: str, budget: str, preset: str, seed: int, threads: int, ext
     ]
     env = {**os.environ, "OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads), "WANDB_MODE": "offline"}
     run_dir.mkdir(parents=True, exist_ok=True)
+    commit = git_commit()
     started = time.perf_counter()
     with (run_dir / "benchmark.log").open("w") as log:
         result = subprocess.run(command, env=env, stdout=log, stderr=subprocess.STDOUT, cwd=ROOT)
@@ -69,7 +70,7 @@ def run_one(dataset: str, budget: str, preset: str, seed: int, threads: int, ext
         records.append(
             {
                 "dataset": dataset, "split": split, "preset": preset, "seed": seed, "budget": budget,
-                "steps": steps, "wall_s": round(wall, 1), "machine": machine_info(), "git_commit": git_commit(),
+                "steps": steps, "wall_s": round(wall, 1), "machine": machine_info(), "git_commit": commit,
                 "run_dir": str(run_dir.relative_to(ROOT)), "command": " ".join(command[1:]),
                 **{m: metrics["overall"][m] for m in METRICS},
                 "num_pairs": metrics["num_pairs"], "per_scene": metrics["per_scene"],
@@ -161,6 +162,9 @@ def main() -> int:
     parser.add_argument("--tables-only", action="store_true", help="only regenerate benchmarks/README.md")
     parser.add_argument("overrides", nargs="*", help="extra Hydra overrides for every run")
     args = parser.parse_args()
+    import torch
+
+    torch.set_num_threads(args.threads)  # so machine_info() names the thread count every run gets
     records = load_records()
     if not args.tables_only:
         done = {_key(r) for r in records}
