@@ -187,7 +187,7 @@ def rich_table(
 
     table = Table(title=title)
     for index, header in enumerate(_HEADERS):
-        table.add_column(header, justify="left" if index == 0 else "right")
+        table.add_column(header, justify="left" if index == 0 else "right", no_wrap=index == 0)
     rows = _rows(summary)
     for row in rows[:-1]:
         table.add_row(*row)
