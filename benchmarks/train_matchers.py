@@ -93,6 +93,19 @@ def _cell(values: list[float | None]) -> str:
     return f"{100 * mean:.1f} ({' / '.join(_percent(v) for v in values)})"
 
 
+def _command_template(record: dict[str, Any]) -> str:
+    """A record's command with its preset, seed and run folder as placeholders."""
+    words = []
+    for word in record["command"].split():
+        key = word.split("=", 1)[0]
+        if key in ("model", "seed"):
+            word = f"{key}=<{'preset' if key == 'model' else key}>"
+        elif key == "hydra.run.dir":
+            word = f"hydra.run.dir=benchmarks/runs/{record['dataset']}/{record['budget']}/<preset>-s<seed>"
+        words.append(word)
+    return " ".join(words)
+
+
 def tables(records: list[dict[str, Any]]) -> str:
     """The Markdown tables of every (dataset, budget), presets as rows, seeds aggregated."""
     sections = []
@@ -105,8 +118,8 @@ def tables(records: list[dict[str, Any]]) -> str:
             f"### {dataset}, budget `{budget}` ({sample['steps']} steps)",
             "",
             f"Metrics in percent: mean over seeds {seeds} (per seed in parentheses). Command of each run: "
-            f"`dmm-align {sample['command'].replace(str(sample['seed']), '<seed>', 0)}` "
-            f"(see `{RECORDS.relative_to(ROOT)}`). Machine: {sample['machine']}.",
+            f"`dmm-align {_command_template(sample)}` (each record in `{RECORDS.relative_to(ROOT)}` has its "
+            f"own). Machine: {sample['machine']}.",
             "",
         ]
         chance = {(r["split"], r["seed"]): r for r in rows_of if r["preset"] == "chance"}
