@@ -1,5 +1,7 @@
 # dmm-align eval: evaluate a preset (model=...) or a checkpoint (ckpt_path=...) on a split.
 defaults:
+  # _self_ first: the groups below, and last `experiment` / `ablation`, override this file's keys
+  - _self_
   - paths: default
   - scale: cpu
   - data: synthetic
@@ -9,7 +11,6 @@ defaults:
   - callbacks: default
   - experiment: null
   - ablation: null
-  - _self_
   - override hydra/help: dmm
 
 task_name: eval

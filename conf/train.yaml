@@ -1,6 +1,8 @@
 # dmm-align train: fit a model, then test it with the protocol settings.
 # Order matters: later entries override earlier ones; `experiment` and `ablation` come last.
 defaults:
+  # _self_ first: the groups below, and last `experiment` / `ablation`, override this file's keys
+  - _self_
   - paths: default
   - scale: cpu
   - data: synthetic
@@ -10,7 +12,6 @@ defaults:
   - callbacks: default
   - experiment: null
   - ablation: null
-  - _self_
   - override hydra/help: dmm
 
 task_name: train

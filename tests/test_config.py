@@ -30,7 +30,14 @@ def test_every_option_composes_and_resolves(config_name: str, group: str) -> Non
 def test_top_level_keys() -> None:
     cfg = compose("train")
     assert cfg.seed == 0 and cfg.ckpt_path is None
-    assert list(cfg.keys())[:7] == ["paths", "scale", "data", "model", "trainer", "logger", "callbacks"]
+    groups = [key for key in cfg if key in ("paths", "scale", "data", "model", "trainer", "logger", "callbacks")]
+    assert groups == ["paths", "scale", "data", "model", "trainer", "logger", "callbacks"]
+
+
+def test_experiment_overrides_top_level_keys() -> None:
+    cfg = compose("eval", ["experiment=demo"], return_hydra_config=True)
+    assert cfg.task_name == "demo"
+    assert compose("train", ["experiment=smoke_train"]).test_ransac_iterations == 5000
 
 
 @pytest.mark.parametrize("override", ["data.raw_rot=x", "scale.image_hieght=3", "trainer.max_epoch=3", "sed=1"])

@@ -22,5 +22,5 @@ data:
   max_pairs:
     val: 16
     test: 32
-# fewer than the protocol's 50000: a near-chance matcher makes RANSAC run every iteration on every pair
-test_ransac_iterations: 5000
+# the protocol's RANSAC iterations for the final test
+test_ransac_iterations: 50000
