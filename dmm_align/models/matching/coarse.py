@@ -55,11 +55,11 @@ class AttentionBlock(nn.Module):
         self.img_ffn = nn.Sequential(nn.Linear(dim, 2 * dim), nn.ReLU(), nn.Linear(2 * dim, dim))
         self.pcd_ffn = nn.Sequential(nn.Linear(dim, 2 * dim), nn.ReLU(), nn.Linear(2 * dim, dim))
 
-    def forward(self, img: Tensor, pcd: Tensor, pcd_pad: Tensor | None = None) -> tuple[Tensor, Tensor]:
-        """img (1, M, C), pcd (1, N, C), pcd_pad (1, N) True where padded -> updated (img, pcd)."""
+    def forward(self, img: Tensor, pcd: Tensor) -> tuple[Tensor, Tensor]:
+        """img (1, M, C), pcd (1, N, C) -> updated (img, pcd)."""
         img = self.norms[0](img + self.img_self(img, img, img, need_weights=False)[0])
-        pcd = self.norms[1](pcd + self.pcd_self(pcd, pcd, pcd, key_padding_mask=pcd_pad, need_weights=False)[0])
-        img_x = self.img_cross(img, pcd, pcd, key_padding_mask=pcd_pad, need_weights=False)[0]
+        pcd = self.norms[1](pcd + self.pcd_self(pcd, pcd, pcd, need_weights=False)[0])
+        img_x = self.img_cross(img, pcd, pcd, need_weights=False)[0]
         pcd_x = self.pcd_cross(pcd, img, img, need_weights=False)[0]
         img = self.norms[2](img + img_x)
         pcd = self.norms[3](pcd + pcd_x)
