@@ -200,12 +200,15 @@ class MatchingOutput:
         fine: the fine-level matching state (per pixel its top-k candidates, soft weights, dustbin mass,
             GT local assignment and features; :class:`dmm_align.models.matching.matchers.FineMatches`),
             None for matchers without a fine level.
+        diagnostics: named scalars to log beside the losses (not optimized), e.g. the fine stage's top-1
+            accuracy against the GT assignment and its chance level.
     """
 
     correspondences: Correspondences
     patch_pairs: PatchPairs | None = None
     losses: dict[str, Tensor] = field(default_factory=dict)
     fine: Any = None
+    diagnostics: dict[str, Tensor] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)

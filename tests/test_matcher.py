@@ -3,15 +3,25 @@ scales, and a short training run whose loss goes down."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import pytest
 import torch
+import torch.nn.functional as F
 
 from dmm_align.config import compose
 from dmm_align.geometry import apply_transform, backproject, pixel_grid, project
 from dmm_align.models.features import ImageFeatures
 from dmm_align.models.matching.coarse import CoarseMatching, overlap_circle_loss
-from dmm_align.models.matching.matchers import FineMatches
-from dmm_align.models.matching.patches import image_patches, local_ground_truth, network_to_original
+from dmm_align.models.matching.matchers import FineMatches, fine_diagnostics
+from dmm_align.models.matching.losses import correspondence_circle_loss
+from dmm_align.models.matching.patches import (
+    fine_pixel_geometry,
+    image_patches,
+    local_ground_truth,
+    network_to_original,
+    pixel_point_correspondences,
+)
 from dmm_align.tasks import build_model
 from dmm_align.types import PairBatch
 
@@ -104,7 +114,7 @@ def test_forward_at_each_scale(scale: str) -> None:
     assert rows == (cfg.scale.patch_size // cfg.scale.fine_stride) ** 2 and cols == cfg.scale.patch_points
     assert fine.topk_index.shape == (num_pairs, rows, 4) and fine.dustbin.shape == (num_pairs, rows)
     assert bool((fine.gt_col < cols).any()), "a plane seen head-on must have GT fine matches"
-    assert set(out.matching.losses) == {"coarse", "fine"}
+    assert set(out.matching.losses) == {"coarse", "fine", "fine_desc"}
     out.loss.backward()
     for component in (model.image_backbone, model.point_backbone, model.matching.coarse):
         grads = [p.grad for p in component.parameters() if p.grad is not None]
@@ -158,3 +168,65 @@ def test_short_training_lowers_the_loss() -> None:
         optimizer.step()
         losses.append(float(loss.detach()))
     assert sum(losses[-3:]) / 3 < 0.8 * sum(losses[:3]) / 3, losses
+
+
+def test_fine_diagnostics_compare_top1_with_chance() -> None:
+    model, _ = _model("cpu", "strict_ds")
+    model.train()
+    output = model.model_step(plane_batch(64, 96), "train")
+    fine = output.matching.fine
+    diagnostics = output.matching.diagnostics
+    assert set(diagnostics) == {"fine_gt_rows", "fine_top1", "fine_top1_chance"}
+    matched = fine.gt_col < fine.col_mask.shape[1]
+    assert diagnostics["fine_gt_rows"].item() == pytest.approx(matched.float().mean().item())
+    assert 0.0 < diagnostics["fine_top1_chance"].item() <= 1.0
+    # scores that put each GT column first make top-1 exact
+    num_cols = fine.col_mask.shape[1]
+    one_hot = F.one_hot(fine.gt_col.clamp(max=num_cols - 1), num_cols).float()
+    cheat = torch.where(matched[:, :, None], one_hot * 10, 0.0)
+    perfect = fine_diagnostics(dataclasses.replace(fine, scores=cheat))
+    assert perfect["fine_top1"].item() == 1.0
+
+
+def test_pixel_point_correspondences_are_true_matches() -> None:
+    model, cfg = _model("cpu")
+    batch = plane_batch(cfg.scale.image_height, cfg.scale.image_width, num_points=4000)
+    img_feats = model.image_backbone(batch.image)
+    patches = image_patches(img_feats, tuple(batch.image.shape[-2:]), cfg.scale.patch_size)
+    geometry = fine_pixel_geometry(batch, 0, patches)
+    cells, point_ids = pixel_point_correspondences(batch, 0, geometry, batch.points, 0.0375, 8.0)
+    assert len(cells) > 1000  # the plane is seen whole: most points have a fine pixel within reach
+    assert len(torch.unique(point_ids)) == len(point_ids)
+    points = batch.points[point_ids]
+    projected, _ = project(apply_transform(points, batch.cloud_to_image[0]), batch.intrinsics[0])
+    assert (projected - geometry.pixels[cells]).norm(dim=-1).max() < 8.0
+    assert (geometry.points_cloud[cells] - points).norm(dim=-1).max() < 0.0375
+
+
+def test_correspondence_circle_loss_prefers_matching_descriptors() -> None:
+    generator = torch.Generator().manual_seed(0)
+    points = torch.rand(64, 3, generator=generator) * 2
+    pixels = torch.rand(64, 2, generator=generator) * 400
+    descriptors = torch.randn(64, 16, generator=generator)
+    geometry = (points + 0.001, pixels + 0.5, points, pixels)
+
+    def loss(img: torch.Tensor, pcd: torch.Tensor) -> torch.Tensor:
+        return correspondence_circle_loss(img, pcd, *geometry)
+
+    shuffled = descriptors[torch.randperm(64, generator=generator)]
+    img = descriptors.clone().requires_grad_(True)
+    matched, mismatched = loss(img, descriptors), loss(descriptors, shuffled)
+    assert matched < 0.5 * mismatched
+    matched.backward()
+    assert torch.isfinite(img.grad).all()
+    # no positive (geometry too far apart): no anchor, zero loss
+    far = correspondence_circle_loss(descriptors, descriptors, points, pixels, points + 1.0, pixels + 100)
+    assert far.item() == 0.0
+
+
+def test_training_step_adds_the_descriptor_term() -> None:
+    model, cfg = _model("cpu", "strict_ds")
+    model.train()
+    output = model.model_step(plane_batch(cfg.scale.image_height, cfg.scale.image_width), "train")
+    assert set(output.loss_terms) == {"coarse", "fine", "fine_desc"}
+    assert output.loss_terms["fine_desc"].requires_grad and output.loss_terms["fine_desc"] > 0

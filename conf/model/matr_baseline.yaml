@@ -14,6 +14,7 @@ name: matr_baseline
 loss_weights:
   coarse: 1.0
   fine: 1.0
+  fine_desc: 1.0
 optimizer:
   _target_: torch.optim.Adam
   _partial_: true

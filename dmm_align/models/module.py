@@ -107,6 +107,9 @@ class RegistrationModule(L.LightningModule):
         size = output.batch.batch_size
         for name, value in output.loss_terms.items():
             self.log(f"{stage}/{name}", value.detach(), batch_size=size)
+        for name, value in output.matching.diagnostics.items():
+            if not torch.isnan(value):
+                self.log(f"{stage}/{name}", value.detach(), batch_size=size)
         if output.loss is not None:
             self.log(f"{stage}/loss", output.loss.detach(), batch_size=size, prog_bar=stage == "train")
 

@@ -7,3 +7,5 @@ _target_: dmm_align.models.matching.matchers.MutualTopKMatching
 k: 1
 threshold: 0.75
 num_candidates: 4
+# 2D3D-MATR's fine loss over GT correspondences sampled across the whole pair (term fine_desc)
+descriptor_correspondences: 256

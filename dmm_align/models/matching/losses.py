@@ -1,4 +1,4 @@
-"""The circle loss shared by the coarse (patch) and fine (pixel-point) levels."""
+"""The circle losses shared by the coarse (patch) and fine (pixel-point) levels."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-__all__ = ["circle_loss"]
+__all__ = ["circle_loss", "correspondence_circle_loss"]
 
 
 def circle_loss(
@@ -49,3 +49,49 @@ def circle_loss(
         per_anchor = F.softplus(torch.logsumexp(pos_logit, dim) + torch.logsumexp(neg_logit, dim)) / log_scale
         sides.append(torch.where(anchor, per_anchor, 0.0).sum() / anchor.sum().clamp_min(1))
     return (sides[0] + sides[1]) / 2
+
+
+def correspondence_circle_loss(
+    img_feats: Tensor,
+    pcd_feats: Tensor,
+    img_points: Tensor,
+    img_pixels: Tensor,
+    pcd_points: Tensor,
+    pcd_pixels: Tensor,
+    positive_radius_3d: float = 0.0375,
+    positive_radius_2d: float = 8.0,
+    negative_radius_3d: float = 0.1,
+    negative_radius_2d: float = 12.0,
+    positive_margin: float = 0.1,
+    negative_margin: float = 1.4,
+    positive_optimal: float = 0.1,
+    negative_optimal: float = 1.4,
+    log_scale: float = 24.0,
+) -> Tensor:
+    """2D3D-MATR's fine loss: a circle loss over M sampled GT pixel-point correspondences of one pair.
+
+    Row i is a pixel, column j a point; every (i, j) of the M x M matrix is judged by geometry, so pixel i's
+    negatives are the other sampled points anywhere in the scene. Positives lie within both positive radii,
+    negatives beyond either negative radius; pairs in between are ignored. Features are compared as unit
+    vectors, d = 2 - 2 cos.
+
+    Args:
+        img_feats: (M, C) fine features of the sampled pixels.
+        pcd_feats: (M, C) fine features of their points.
+        img_points: (M, 3) the pixels lifted with the query depth, in the cloud frame.
+        img_pixels: (M, 2) the pixels (original resolution).
+        pcd_points: (M, 3) the points (cloud frame).
+        pcd_pixels: (M, 2) the points projected with the GT pose.
+
+    Returns:
+        A scalar (0, attached, when there is no anchor).
+    """
+    dist_3d = torch.cdist(img_points, pcd_points)
+    dist_2d = torch.cdist(img_pixels, pcd_pixels)
+    positive = (dist_3d < positive_radius_3d) & (dist_2d < positive_radius_2d)
+    negative = (dist_3d > negative_radius_3d) | (dist_2d > negative_radius_2d)
+    cosine = F.normalize(img_feats, dim=-1) @ F.normalize(pcd_feats, dim=-1).T
+    return circle_loss(
+        2.0 - 2.0 * cosine, positive, negative, None,
+        positive_margin, negative_margin, positive_optimal, negative_optimal, log_scale,
+    )

@@ -19,6 +19,7 @@ from dmm_align.geometry import apply_transform, project
 from dmm_align.models.base import Matching
 from dmm_align.models.features import ImageFeatures, PointFeatures
 from dmm_align.models.matching.coarse import CoarseMatching, overlap_circle_loss
+from dmm_align.models.matching.losses import correspondence_circle_loss
 from dmm_align.models.matching.formulations import (
     FineAssignment,
     FineFormulation,
@@ -35,6 +36,7 @@ from dmm_align.models.matching.patches import (
     image_patches,
     local_ground_truth,
     patch_overlaps,
+    pixel_point_correspondences,
     point_patches,
 )
 from dmm_align.models.point.ops import gather_padded
@@ -43,6 +45,7 @@ from dmm_align.types import Correspondences, MatchingOutput, PairBatch, PatchPai
 
 __all__ = [
     "FineMatches",
+    "fine_diagnostics",
     "CoarseToFineMatching",
     "MutualTopKMatching",
     "StrictDSMatching",
@@ -109,6 +112,12 @@ class CoarseToFineMatching(Matching):
         cosine_scores: fine scores are cosine similarities (hard matching) instead of scaled dot products.
         num_candidates: k, each row's candidates exposed for refinement.
         distance_3d, distance_2d: ground-truth correspondence thresholds (metres, original pixels).
+        descriptor_correspondences: M; when > 0, training adds 2D3D-MATR's fine loss as the term
+            ``fine_desc``: a circle loss over M GT pixel-point correspondences sampled over the whole pair
+            (:func:`correspondence_circle_loss`), whose negatives lie anywhere in the scene. The formulation's
+            own loss only sees the hard negatives inside each patch pair, from which the fine features learn
+            slowly.
+        descriptor_negative_3d, descriptor_negative_2d: its negative radii (metres, original pixels).
     """
 
     def __init__(
@@ -120,8 +129,13 @@ class CoarseToFineMatching(Matching):
         num_candidates: int = 4,
         distance_3d: float = 0.0375,
         distance_2d: float = 8.0,
+        descriptor_correspondences: int = 0,
+        descriptor_negative_3d: float = 0.1,
+        descriptor_negative_2d: float = 12.0,
     ) -> None:
         super().__init__()
+        if descriptor_correspondences < 0:
+            raise ValueError(f"descriptor_correspondences must be >= 0, got {descriptor_correspondences}")
         self.coarse = coarse
         self.formulation = formulation
         self.extraction_threshold = extraction_threshold
@@ -129,6 +143,9 @@ class CoarseToFineMatching(Matching):
         self.num_candidates = num_candidates
         self.distance_3d = distance_3d
         self.distance_2d = distance_2d
+        self.descriptor_correspondences = descriptor_correspondences
+        self.descriptor_negative_3d = descriptor_negative_3d
+        self.descriptor_negative_2d = descriptor_negative_2d
 
     def _fine_scores(self, img_f: Tensor, pcd_f: Tensor) -> Tensor:
         if self.cosine_scores:
@@ -150,7 +167,7 @@ class CoarseToFineMatching(Matching):
         offsets_f = torch.cat([pcd_feats.lengths_f.new_zeros(1), pcd_feats.lengths_f.cumsum(0)])
         geometries = [fine_pixel_geometry(batch, b, patches) for b in range(batch.batch_size)]
 
-        coarse_losses, selections = [], []
+        coarse_losses, descriptor_losses, selections = [], [], []
         for b in range(batch.batch_size):
             c0, c1 = int(offsets_c[b]), int(offsets_c[b + 1])
             f0, f1 = int(offsets_f[b]), int(offsets_f[b + 1])
@@ -166,6 +183,10 @@ class CoarseToFineMatching(Matching):
             gt_dense[gt.img_patch, gt.node] = True
             if self.training:
                 coarse_losses.append(overlap_circle_loss(out.similarity, gt.img_patch, gt.node, gt.overlap, node_valid))
+                if self.descriptor_correspondences:
+                    descriptor_losses.append(self._descriptor_loss(
+                        batch, b, img_feats.feats_f[b], pcd_feats.feats_f[f0:f1], pcd_feats.points_f[f0:f1], geometries[b]
+                    ))
                 keep = node_valid[gt.node]
                 order = torch.randperm(int(keep.sum()), device=keep.device)[: self.coarse.max_train_pairs]
                 img_patch, node = gt.img_patch[keep][order], gt.node[keep][order]
@@ -180,8 +201,27 @@ class CoarseToFineMatching(Matching):
         if self.training:
             losses["coarse"] = torch.stack(coarse_losses).mean()
             losses["fine"] = self.formulation.loss(fine.assignment, fine.gt_col, fine.gt_row)
+            if descriptor_losses:
+                losses["fine_desc"] = torch.stack(descriptor_losses).mean()
         patch_pairs = PatchPairs(selection.img_patch, selection.node, selection.batch, selection.is_inlier)
-        return MatchingOutput(self._extract(fine, pcd_feats), patch_pairs, losses, fine)
+        return MatchingOutput(self._extract(fine, pcd_feats), patch_pairs, losses, fine, fine_diagnostics(fine))
+
+    def _descriptor_loss(
+        self, batch: PairBatch, index: int, img_feats_f: Tensor, pcd_feats_f: Tensor, points_f: Tensor, geometry
+    ) -> Tensor:
+        """The ``fine_desc`` term of one sample: img_feats_f (C, H_f, W_f), pcd_feats_f (N, C), points_f (N, 3)."""
+        cells, point_ids = pixel_point_correspondences(batch, index, geometry, points_f, self.distance_3d, self.distance_2d)
+        if len(cells) > self.descriptor_correspondences:
+            keep = torch.randperm(len(cells), device=cells.device)[: self.descriptor_correspondences]
+            cells, point_ids = cells[keep], point_ids[keep]
+        if not len(cells):
+            return img_feats_f.sum() * 0.0 + pcd_feats_f.sum() * 0.0
+        points = points_f[point_ids]
+        pcd_pixels, _ = project(apply_transform(points, batch.cloud_to_image[index]), batch.intrinsics[index])
+        return correspondence_circle_loss(
+            img_feats_f.flatten(1).T[cells], pcd_feats_f[point_ids], geometry.points_cloud[cells], geometry.pixels[cells],
+            points, pcd_pixels, self.distance_3d, self.distance_2d, self.descriptor_negative_3d, self.descriptor_negative_2d,
+        )
 
     def _fine(self, batch, img_feats, pcd_feats, patches, node_index, geometries, selection) -> FineMatches:
         rows = patches.fine_index[selection.img_patch]  # (P, m)
@@ -218,6 +258,29 @@ class CoarseToFineMatching(Matching):
             weights=weight,
             batch_index=fine.pair_batch[pair],
         )
+
+
+@torch.no_grad()
+def fine_diagnostics(fine: FineMatches) -> dict[str, Tensor]:
+    """How well the fine scores rank the GT point, against picking a real column at random.
+
+    Returns:
+        ``fine_gt_rows``: fraction of rows with a GT column; ``fine_top1``: fraction of those whose
+        highest-scoring real column is the GT column; ``fine_top1_chance``: the same for a uniformly random real
+        column (the mean of 1 / n' over those rows). NaN when no row has a GT column.
+    """
+    num_cols = fine.col_mask.shape[1]
+    matched = fine.gt_col < num_cols
+    real_cols = fine.col_mask.sum(dim=1, keepdim=True).expand_as(fine.gt_col).to(fine.scores.dtype)
+    best = fine.scores.masked_fill(~fine.col_mask[:, None, :], float("-inf")).argmax(dim=2) if num_cols else fine.gt_col
+    hit = best == fine.gt_col
+    nan = fine.scores.new_tensor(float("nan"))
+    count = matched.sum()
+    return {
+        "fine_gt_rows": matched.to(fine.scores.dtype).mean() if matched.numel() else nan,
+        "fine_top1": hit[matched].to(fine.scores.dtype).mean() if count else nan,
+        "fine_top1_chance": (1.0 / real_cols[matched]).mean() if count else nan,
+    }
 
 
 @AXES["matching"].register("mutual_topk")

@@ -32,6 +32,7 @@ __all__ = [
     "fine_pixel_geometry",
     "patch_overlaps",
     "local_ground_truth",
+    "pixel_point_correspondences",
 ]
 
 
@@ -286,3 +287,40 @@ def local_ground_truth(
     mutual_row = has_row & (best_col.gather(1, best_row) == cols)
     gt_row = torch.where(mutual_row, best_row, torch.full_like(best_row, num_rows))
     return gt_col, gt_row
+
+
+@torch.no_grad()
+def pixel_point_correspondences(
+    batch: PairBatch,
+    index: int,
+    geometry: FinePixelGeometry,
+    points_f: Tensor,
+    distance_3d: float = 0.0375,
+    distance_2d: float = 8.0,
+) -> tuple[Tensor, Tensor]:
+    """GT correspondences of one sample over the whole image: each fine point and its nearest lifted fine
+    pixel, when within ``distance_3d`` in 3D and ``distance_2d`` in the original image.
+
+    Args:
+        batch: the batch.
+        index: the sample.
+        geometry: the sample's lifted fine pixels.
+        points_f: (N, 3) the sample's fine points.
+
+    Returns:
+        cells: (K,) flat fine-map cell of each correspondence.
+        points: (K,) its point index within the sample.
+    """
+    device = points_f.device
+    valid_cells = torch.nonzero(geometry.valid).squeeze(1)
+    if not len(valid_cells) or not len(points_f):
+        empty = torch.zeros(0, dtype=torch.long, device=device)
+        return empty, empty
+    one = torch.ones(1, dtype=torch.long, device=device)
+    lifted = geometry.points_cloud[valid_cells]
+    nearest = radius_neighbors(points_f, one * len(points_f), lifted, one * len(lifted), distance_3d, 1)[:, 0]
+    hit = nearest < len(lifted)
+    cells = valid_cells[nearest.clamp(max=len(lifted) - 1)]
+    hit &= (_projected(points_f, batch, index) - geometry.pixels[cells]).norm(dim=-1) < distance_2d
+    point_ids = torch.nonzero(hit).squeeze(1)
+    return cells[point_ids], point_ids
