@@ -16,7 +16,6 @@ __all__ = ["hydra_entry"]
 log = logging.getLogger("dmm_align")
 
 
-
 def _print_summary(summary: dict) -> None:
     from dmm_align.metrics.report import rich_table
 
