@@ -113,13 +113,14 @@ def tables(records: list[dict[str, Any]]) -> str:
     for dataset, budget in groups:
         rows_of = [r for r in records if r["dataset"] == dataset and r["budget"] == budget]
         seeds = sorted({r["seed"] for r in rows_of})
+        commits = sorted({r["git_commit"] for r in rows_of})
         sample = rows_of[0]
         lines = [
             f"### {dataset}, budget `{budget}` ({sample['steps']} steps)",
             "",
             f"Metrics in percent: mean over seeds {seeds} (per seed in parentheses). Command of each run: "
             f"`dmm-align {_command_template(sample)}` (each record in `{RECORDS.relative_to(ROOT)}` has its "
-            f"own). Machine: {sample['machine']}.",
+            f"own). Machine: {sample['machine']}. Code: commit{'s' if len(commits) > 1 else ''} {', '.join(commits)}.",
             "",
         ]
         chance = {(r["split"], r["seed"]): r for r in rows_of if r["preset"] == "chance"}
@@ -155,12 +156,18 @@ def write_readme(records: list[dict[str, Any]]) -> None:
         "`python benchmarks/train_matchers.py --dataset <dataset> --budget <experiment> --seeds 0 1` trains",
         "every preset on the budget of `conf/experiment/<experiment>.yaml` and appends the results.",
         "`chance` is the same pipeline (trained coarse stage) with a random point of the patch for every pixel.",
+        "Runs on code before commit 6daed52 trained the fine features with each formulation's loss alone; from",
+        "6daed52 on, every preset (chance included) also trains them with 2D3D-MATR's descriptor loss (`fine_desc`).",
         "",
         tables(records) if records else "(no records yet)",
         "",
     ]
     if latency.is_file():
         text += ["## Inference latency, memory and scaling", "", latency.read_text().strip(), ""]
+    learnability = ROOT / "benchmarks" / "results" / "fine_learnability.md"
+    if learnability.is_file():
+        body = learnability.read_text().strip().split("\n", 1)[1].strip()  # without its own title
+        text += ["## Fine-stage learnability", "", body.replace("\n## ", "\n### "), ""]
     README.write_text("\n".join(text))
 
 

@@ -35,8 +35,8 @@ def test_top_level_keys() -> None:
 
 
 def test_experiment_overrides_top_level_keys() -> None:
-    cfg = compose("eval", ["experiment=demo"], return_hydra_config=True)
-    assert cfg.task_name == "demo"
+    cfg = compose("train", ["experiment=demo"], return_hydra_config=True)
+    assert cfg.task_name == "demo" and cfg.model.name == "matr_baseline" and cfg.trainer.max_steps == 300
     assert compose("train", ["experiment=smoke_train"]).test_ransac_iterations == 5000
 
 
