@@ -16,7 +16,8 @@ candidate patch pairs that have a GT point:
   criterion) / the fraction of the patch's points that do, which is what a random pick scores.
 
 It appends one record per invocation to ``<out>/fine_learnability.json`` (``--out``, default
-``benchmarks/results``) and rewrites ``fine_learnability.md`` from all records. A benchmark, not a test: numbers depend on the machine only
+``benchmarks/results``; run one invocation at a time per folder, appending is not locked) and rewrites
+``fine_learnability.md`` from all records. A benchmark, not a test: numbers depend on the machine only
 through wall time.
 """
 

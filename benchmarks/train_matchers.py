@@ -1,12 +1,13 @@
 """Trains and tests the matcher presets on one budget and records the results.
 
     python benchmarks/train_matchers.py --dataset synthetic --budget bench_synthetic --seeds 0 1
+    python benchmarks/train_matchers.py --dataset synthetic --budget bench_synthetic --presets matr_baseline --replace
     python benchmarks/train_matchers.py --tables-only
 
 Each (dataset, budget, preset, seed) is one `dmm-align train` run in its own folder under
 benchmarks/runs/. Its val and test metrics are appended to benchmarks/results/train_records.json (a run
-already recorded is skipped, so the script can be resumed or extended over several sittings), and the
-tables in benchmarks/README.md are regenerated from all records. The budget is an experiment config
+already recorded is skipped, so the script can be resumed or extended over several sittings; ``--replace``
+retrains and replaces it), and the tables in benchmarks/README.md are regenerated from all records. The budget is an experiment config
 (conf/experiment/<budget>.yaml): steps, pair caps and RANSAC iterations, the same for every preset.
 """
 
@@ -15,6 +16,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import subprocess
 import sys
 import time
@@ -156,8 +158,8 @@ def write_readme(records: list[dict[str, Any]]) -> None:
         "`python benchmarks/train_matchers.py --dataset <dataset> --budget <experiment> --seeds 0 1` trains",
         "every preset on the budget of `conf/experiment/<experiment>.yaml` and appends the results.",
         "`chance` is the same pipeline (trained coarse stage) with a random point of the patch for every pixel.",
-        "Runs on code before commit 6daed52 trained the fine features with each formulation's loss alone; from",
-        "6daed52 on, every preset (chance included) also trains them with 2D3D-MATR's descriptor loss (`fine_desc`).",
+        "`matr_baseline` also trains its fine features with 2D3D-MATR's own fine loss (`fine_desc`, a circle loss",
+        "over GT correspondences sampled across the whole pair); its records before commit 6daed52 did not.",
         "",
         tables(records) if records else "(no records yet)",
         "",
@@ -180,6 +182,9 @@ def main() -> int:
     parser.add_argument("--jobs", type=int, default=2, help="runs at once")
     parser.add_argument("--threads", type=int, default=1, help="torch threads per run")
     parser.add_argument("--tables-only", action="store_true", help="only regenerate benchmarks/README.md")
+    parser.add_argument("--replace", action="store_true",
+                        help="retrain runs already recorded (their run folders are deleted first) and replace their "
+                             "records, e.g. after a change to a preset")
     parser.add_argument("overrides", nargs="*", help="extra Hydra overrides for every run")
     args = parser.parse_args()
     import torch
@@ -187,9 +192,12 @@ def main() -> int:
     torch.set_num_threads(args.threads)  # so machine_info() names the thread count every run gets
     records = load_records()
     if not args.tables_only:
-        done = {_key(r) for r in records}
+        done = set() if args.replace else {_key(r) for r in records}
         todo = [(p, s) for s in args.seeds for p in args.presets
                 if (args.dataset, args.budget, p, s, "test") not in done]
+        if args.replace:
+            for preset, seed in todo:
+                shutil.rmtree(_run_dir(args.dataset, args.budget, preset, seed), ignore_errors=True)
         print(f"{len(todo)} run(s) to do, {args.jobs} at a time", flush=True)
         with ThreadPoolExecutor(max_workers=args.jobs) as pool:
             futures = [pool.submit(run_one, args.dataset, args.budget, p, s, args.threads, args.overrides) for p, s in todo]

@@ -224,9 +224,11 @@ def test_correspondence_circle_loss_prefers_matching_descriptors() -> None:
     assert far.item() == 0.0
 
 
-def test_training_step_adds_the_descriptor_term() -> None:
-    model, cfg = _model("cpu", "strict_ds")
+@pytest.mark.parametrize(("preset", "has_descriptor_term"), [("matr_baseline", True), ("strict_ds", False)])
+def test_descriptor_term_belongs_to_the_matr_baseline(preset: str, has_descriptor_term: bool) -> None:
+    model, cfg = _model("cpu", preset)
     model.train()
     output = model.model_step(plane_batch(cfg.scale.image_height, cfg.scale.image_width), "train")
-    assert set(output.loss_terms) == {"coarse", "fine", "fine_desc"}
-    assert output.loss_terms["fine_desc"].requires_grad and output.loss_terms["fine_desc"] > 0
+    assert set(output.loss_terms) == {"coarse", "fine"} | ({"fine_desc"} if has_descriptor_term else set())
+    if has_descriptor_term:
+        assert output.loss_terms["fine_desc"].requires_grad and output.loss_terms["fine_desc"] > 0

@@ -7,5 +7,6 @@ _target_: dmm_align.models.matching.matchers.MutualTopKMatching
 k: 1
 threshold: 0.75
 num_candidates: 4
-# 2D3D-MATR's fine loss over GT correspondences sampled across the whole pair (term fine_desc)
+# 2D3D-MATR's own fine loss: a circle loss over 256 GT correspondences sampled across the whole pair
+# (term fine_desc), beside the per-patch-pair circle loss of the formulation (term fine)
 descriptor_correspondences: 256

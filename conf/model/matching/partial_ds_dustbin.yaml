@@ -8,5 +8,3 @@ iterations: 100
 init_alpha: 1.0
 extraction_threshold: 0.1
 num_candidates: 4
-# 2D3D-MATR's fine loss over GT correspondences sampled across the whole pair (term fine_desc)
-descriptor_correspondences: 256

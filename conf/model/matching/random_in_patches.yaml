@@ -6,5 +6,3 @@ defaults:
 _target_: dmm_align.models.matching.matchers.RandomInPatchesMatching
 seed: ${seed}
 num_candidates: 4
-# 2D3D-MATR's fine loss over GT correspondences sampled across the whole pair (term fine_desc)
-descriptor_correspondences: 256

@@ -7,5 +7,3 @@ _target_: dmm_align.models.matching.matchers.StrictDSMatching
 iterations: 100
 extraction_threshold: 0.1
 num_candidates: 4
-# 2D3D-MATR's fine loss over GT correspondences sampled across the whole pair (term fine_desc)
-descriptor_correspondences: 256
