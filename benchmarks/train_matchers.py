@@ -146,8 +146,13 @@ def tables(records: list[dict[str, Any]]) -> str:
     return "\n".join(sections)
 
 
+def _subsection(path: Path) -> str:
+    """A generated Markdown file without its title, its sections demoted one level."""
+    body = path.read_text().strip().split("\n", 1)[1].strip()
+    return "\n".join("#" + line if line.startswith("## ") else line for line in body.splitlines())
+
+
 def write_readme(records: list[dict[str, Any]]) -> None:
-    latency = ROOT / "benchmarks" / "results" / "latency.md"
     text = [
         "# Benchmarks",
         "",
@@ -164,12 +169,15 @@ def write_readme(records: list[dict[str, Any]]) -> None:
         tables(records) if records else "(no records yet)",
         "",
     ]
-    if latency.is_file():
-        text += ["## Inference latency, memory and scaling", "", latency.read_text().strip(), ""]
-    learnability = ROOT / "benchmarks" / "results" / "fine_learnability.md"
-    if learnability.is_file():
-        body = learnability.read_text().strip().split("\n", 1)[1].strip()  # without its own title
-        text += ["## Fine-stage learnability", "", body.replace("\n## ", "\n### "), ""]
+    sections = (
+        ("Inference latency, memory and scaling", "latency.md"),
+        ("Loss balance at initialization", "loss_balance.md"),
+        ("Fine-stage learnability", "fine_learnability.md"),
+    )
+    for title, name in sections:
+        path = ROOT / "benchmarks" / "results" / name
+        if path.is_file():
+            text += [f"## {title}", "", _subsection(path), ""]
     README.write_text("\n".join(text))
 
 
