@@ -43,6 +43,8 @@ def plane_batch(height: int, width: int, num_points: int = 3000, seed: int = 0) 
 
 
 def _model(scale: str, preset: str = "matr_baseline"):
+    """A freshly built preset; the seed fixes its initial weights, so a test does not depend on test order."""
+    torch.manual_seed(0)
     cfg = compose("train", [f"model={preset}", f"scale={scale}", "logger=none", "paths.run_dir=/tmp/unused"])
     return build_model(cfg), cfg
 
