@@ -33,7 +33,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from dmm_align.models.matching.losses import circle_loss
+from dmm_align.models.matching.losses import fine_circle_loss
 
 __all__ = [
     "FineAssignment",
@@ -50,7 +50,6 @@ __all__ = [
     "unmatched_log_mass",
     "log1mexp",
     "assignment_nll",
-    "fine_circle_loss",
     "large_negative",
 ]
 
@@ -348,32 +347,6 @@ def assignment_nll(
     unmatched_total = torch.where(unmatched_row, row_terms, 0.0).sum() + torch.where(unmatched_col, col_terms, 0.0).sum()
     unmatched_loss = -unmatched_total / (unmatched_row.sum() + unmatched_col.sum()).clamp_min(1)
     return match_loss + unmatched_loss
-
-
-def fine_circle_loss(
-    cosine: Tensor,
-    positive: Tensor,
-    negative: Tensor,
-    positive_margin: float = 0.1,
-    negative_margin: float = 1.4,
-    positive_optimal: float = 0.1,
-    negative_optimal: float = 1.4,
-    log_scale: float = 24.0,
-) -> Tensor:
-    """Circle loss on the squared feature distance d = 2 - 2 cos of unit features (:func:`circle_loss`).
-
-    Args:
-        cosine: (P, m, n) cosine similarities.
-        positive: (P, m, n) positive pairs.
-        negative: (P, m, n) negative pairs.
-
-    Returns:
-        A scalar (0 when there is no anchor).
-    """
-    return circle_loss(
-        2.0 - 2.0 * cosine, positive, negative, None,
-        positive_margin, negative_margin, positive_optimal, negative_optimal, log_scale,
-    )
 
 
 # ----------------------------------------------------------------------------------------------------------

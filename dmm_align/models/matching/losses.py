@@ -6,7 +6,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-__all__ = ["circle_loss", "correspondence_circle_loss"]
+__all__ = ["circle_loss", "fine_circle_loss", "correspondence_circle_loss"]
 
 
 def circle_loss(
@@ -51,6 +51,32 @@ def circle_loss(
     return (sides[0] + sides[1]) / 2
 
 
+def fine_circle_loss(
+    cosine: Tensor,
+    positive: Tensor,
+    negative: Tensor,
+    positive_margin: float = 0.1,
+    negative_margin: float = 1.4,
+    positive_optimal: float = 0.1,
+    negative_optimal: float = 1.4,
+    log_scale: float = 24.0,
+) -> Tensor:
+    """Circle loss on the squared feature distance d = 2 - 2 cos of unit features (:func:`circle_loss`).
+
+    Args:
+        cosine: (P, m, n) cosine similarities.
+        positive: (P, m, n) positive pairs.
+        negative: (P, m, n) negative pairs.
+
+    Returns:
+        A scalar (0 when there is no anchor).
+    """
+    return circle_loss(
+        2.0 - 2.0 * cosine, positive, negative, None,
+        positive_margin, negative_margin, positive_optimal, negative_optimal, log_scale,
+    )
+
+
 def correspondence_circle_loss(
     img_feats: Tensor,
     pcd_feats: Tensor,
@@ -91,7 +117,6 @@ def correspondence_circle_loss(
     positive = (dist_3d < positive_radius_3d) & (dist_2d < positive_radius_2d)
     negative = (dist_3d > negative_radius_3d) | (dist_2d > negative_radius_2d)
     cosine = F.normalize(img_feats, dim=-1) @ F.normalize(pcd_feats, dim=-1).T
-    return circle_loss(
-        2.0 - 2.0 * cosine, positive, negative, None,
-        positive_margin, negative_margin, positive_optimal, negative_optimal, log_scale,
+    return fine_circle_loss(
+        cosine, positive, negative, positive_margin, negative_margin, positive_optimal, negative_optimal, log_scale
     )
