@@ -50,12 +50,13 @@ def hit_rates(fine: Any, depth: Any, intrinsics: Any, cloud_to_image: Any) -> tu
     """
     import torch
 
-    from dmm_align.geometry import apply_transform, backproject
+    from dmm_align.geometry import apply_transform, backproject, sample_depth
 
     batch_of = fine.pair_batch
-    cols = fine.pixels[..., 0].round().long().clamp(0, depth.shape[2] - 1)
-    rows = fine.pixels[..., 1].round().long().clamp(0, depth.shape[1] - 1)
-    pixel_depth = depth[batch_of[:, None].expand_as(cols), rows, cols]  # (P, m)
+    pixel_depth = fine.pixels.new_zeros(fine.pixels.shape[:2])  # (P, m)
+    for sample in torch.unique(batch_of).tolist():
+        pairs = batch_of == sample
+        pixel_depth[pairs] = sample_depth(depth[sample], fine.pixels[pairs].reshape(-1, 2)).reshape(-1, fine.pixels.shape[1])
     lifted = backproject(fine.pixels, pixel_depth, intrinsics[batch_of])  # (P, m, 3)
     in_camera = apply_transform(fine.points, cloud_to_image[batch_of])  # (P, n, 3)
     near = (torch.cdist(lifted, in_camera) < INLIER_M) & fine.col_mask[:, None, :]  # (P, m, n)

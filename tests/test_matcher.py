@@ -196,12 +196,12 @@ def test_pixel_point_correspondences_are_true_matches() -> None:
     img_feats = model.image_backbone(batch.image)
     patches = image_patches(img_feats, tuple(batch.image.shape[-2:]), cfg.scale.patch_size)
     geometry = fine_pixel_geometry(batch, 0, patches)
-    cells, point_ids = pixel_point_correspondences(batch, 0, geometry, batch.points, 0.0375, 8.0)
+    projected, _ = project(apply_transform(batch.points, batch.cloud_to_image[0]), batch.intrinsics[0])
+    cells, point_ids = pixel_point_correspondences(geometry, batch.points, projected, 0.0375, 8.0)
     assert len(cells) > 1000  # the plane is seen whole: most points have a fine pixel within reach
     assert len(torch.unique(point_ids)) == len(point_ids)
     points = batch.points[point_ids]
-    projected, _ = project(apply_transform(points, batch.cloud_to_image[0]), batch.intrinsics[0])
-    assert (projected - geometry.pixels[cells]).norm(dim=-1).max() < 8.0
+    assert (projected[point_ids] - geometry.pixels[cells]).norm(dim=-1).max() < 8.0
     assert (geometry.points_cloud[cells] - points).norm(dim=-1).max() < 0.0375
 
 

@@ -19,7 +19,6 @@ from dmm_align.geometry import apply_transform, project
 from dmm_align.models.base import Matching
 from dmm_align.models.features import ImageFeatures, PointFeatures
 from dmm_align.models.matching.coarse import CoarseMatching, overlap_circle_loss
-from dmm_align.models.matching.losses import correspondence_circle_loss
 from dmm_align.models.matching.formulations import (
     FineAssignment,
     FineFormulation,
@@ -31,7 +30,9 @@ from dmm_align.models.matching.formulations import (
     extract_matches,
     topk_candidates,
 )
+from dmm_align.models.matching.losses import correspondence_circle_loss
 from dmm_align.models.matching.patches import (
+    FinePixelGeometry,
     fine_pixel_geometry,
     image_patches,
     local_ground_truth,
@@ -207,20 +208,26 @@ class CoarseToFineMatching(Matching):
         return MatchingOutput(self._extract(fine, pcd_feats), patch_pairs, losses, fine, fine_diagnostics(fine))
 
     def _descriptor_loss(
-        self, batch: PairBatch, index: int, img_feats_f: Tensor, pcd_feats_f: Tensor, points_f: Tensor, geometry
+        self,
+        batch: PairBatch,
+        index: int,
+        img_feats_f: Tensor,
+        pcd_feats_f: Tensor,
+        points_f: Tensor,
+        geometry: FinePixelGeometry,
     ) -> Tensor:
         """The ``fine_desc`` term of one sample: img_feats_f (C, H_f, W_f), pcd_feats_f (N, C), points_f (N, 3)."""
-        cells, point_ids = pixel_point_correspondences(batch, index, geometry, points_f, self.distance_3d, self.distance_2d)
+        projected, _ = project(apply_transform(points_f, batch.cloud_to_image[index]), batch.intrinsics[index])
+        cells, point_ids = pixel_point_correspondences(geometry, points_f, projected, self.distance_3d, self.distance_2d)
         if len(cells) > self.descriptor_correspondences:
             keep = torch.randperm(len(cells), device=cells.device)[: self.descriptor_correspondences]
             cells, point_ids = cells[keep], point_ids[keep]
         if not len(cells):
             return img_feats_f.sum() * 0.0 + pcd_feats_f.sum() * 0.0
-        points = points_f[point_ids]
-        pcd_pixels, _ = project(apply_transform(points, batch.cloud_to_image[index]), batch.intrinsics[index])
         return correspondence_circle_loss(
             img_feats_f.flatten(1).T[cells], pcd_feats_f[point_ids], geometry.points_cloud[cells], geometry.pixels[cells],
-            points, pcd_pixels, self.distance_3d, self.distance_2d, self.descriptor_negative_3d, self.descriptor_negative_2d,
+            points_f[point_ids], projected[point_ids],
+            self.distance_3d, self.distance_2d, self.descriptor_negative_3d, self.descriptor_negative_2d,
         )
 
     def _fine(self, batch, img_feats, pcd_feats, patches, node_index, geometries, selection) -> FineMatches:
@@ -271,15 +278,16 @@ def fine_diagnostics(fine: FineMatches) -> dict[str, Tensor]:
     """
     num_cols = fine.col_mask.shape[1]
     matched = fine.gt_col < num_cols
-    real_cols = fine.col_mask.sum(dim=1, keepdim=True).expand_as(fine.gt_col).to(fine.scores.dtype)
-    best = fine.scores.masked_fill(~fine.col_mask[:, None, :], float("-inf")).argmax(dim=2) if num_cols else fine.gt_col
-    hit = best == fine.gt_col
     nan = fine.scores.new_tensor(float("nan"))
-    count = matched.sum()
+    gt_rows = matched.to(fine.scores.dtype).mean() if matched.numel() else nan
+    if not bool(matched.any()):
+        return {"fine_gt_rows": gt_rows, "fine_top1": nan, "fine_top1_chance": nan}
+    best = fine.scores.masked_fill(~fine.col_mask[:, None, :], float("-inf")).argmax(dim=2)
+    real_cols = fine.col_mask.sum(dim=1, keepdim=True).expand_as(fine.gt_col).to(fine.scores.dtype)
     return {
-        "fine_gt_rows": matched.to(fine.scores.dtype).mean() if matched.numel() else nan,
-        "fine_top1": hit[matched].to(fine.scores.dtype).mean() if count else nan,
-        "fine_top1_chance": (1.0 / real_cols[matched]).mean() if count else nan,
+        "fine_gt_rows": gt_rows,
+        "fine_top1": (best == fine.gt_col)[matched].to(fine.scores.dtype).mean(),
+        "fine_top1_chance": (1.0 / real_cols[matched]).mean(),
     }
 
 

@@ -26,6 +26,7 @@ __all__ = [
     "ImagePatches",
     "PointPatches",
     "PatchOverlaps",
+    "FinePixelGeometry",
     "image_patches",
     "point_patches",
     "network_to_original",
@@ -222,12 +223,9 @@ def patch_overlaps(
     if len(valid_cells) and len(points_f):
         projected = _projected(points_f, batch, index)
         # points -> nearest lifted pixel
-        nn_px = radius_neighbors(points_f, one * len(points_f), lifted, one * len(lifted), distance_3d, 1)[:, 0]
-        hit = nn_px < len(lifted)
-        hit &= node_of_point >= 0
-        hit_px = nn_px.clamp(max=len(lifted) - 1)
-        hit &= (projected - geometry.pixels[valid_cells[hit_px]]).norm(dim=-1) < distance_2d
-        keys = node_of_point[hit] * num_patches + patch_of_cell[valid_cells[hit_px[hit]]]
+        cells, point_ids = pixel_point_correspondences(geometry, points_f, projected, distance_3d, distance_2d)
+        assigned = node_of_point[point_ids] >= 0
+        keys = node_of_point[point_ids[assigned]] * num_patches + patch_of_cell[cells[assigned]]
         count_pt.index_add_(0, keys, torch.ones_like(keys, dtype=count_pt.dtype))
         # lifted pixels -> nearest point
         nn_pt = radius_neighbors(lifted, one * len(lifted), points_f, one * len(points_f), distance_3d, 1)[:, 0]
@@ -291,10 +289,9 @@ def local_ground_truth(
 
 @torch.no_grad()
 def pixel_point_correspondences(
-    batch: PairBatch,
-    index: int,
     geometry: FinePixelGeometry,
     points_f: Tensor,
+    points_projected: Tensor,
     distance_3d: float = 0.0375,
     distance_2d: float = 8.0,
 ) -> tuple[Tensor, Tensor]:
@@ -302,10 +299,9 @@ def pixel_point_correspondences(
     pixel, when within ``distance_3d`` in 3D and ``distance_2d`` in the original image.
 
     Args:
-        batch: the batch.
-        index: the sample.
         geometry: the sample's lifted fine pixels.
         points_f: (N, 3) the sample's fine points.
+        points_projected: (N, 2) the points projected with the GT pose (original pixels).
 
     Returns:
         cells: (K,) flat fine-map cell of each correspondence.
@@ -321,6 +317,6 @@ def pixel_point_correspondences(
     nearest = radius_neighbors(points_f, one * len(points_f), lifted, one * len(lifted), distance_3d, 1)[:, 0]
     hit = nearest < len(lifted)
     cells = valid_cells[nearest.clamp(max=len(lifted) - 1)]
-    hit &= (_projected(points_f, batch, index) - geometry.pixels[cells]).norm(dim=-1) < distance_2d
+    hit &= (points_projected - geometry.pixels[cells]).norm(dim=-1) < distance_2d
     point_ids = torch.nonzero(hit).squeeze(1)
     return cells[point_ids], point_ids
