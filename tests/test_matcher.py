@@ -234,3 +234,10 @@ def test_descriptor_term_belongs_to_the_matr_baseline(preset: str, has_descripto
     assert set(output.loss_terms) == {"coarse", "fine"} | ({"fine_desc"} if has_descriptor_term else set())
     if has_descriptor_term:
         assert output.loss_terms["fine_desc"].requires_grad and output.loss_terms["fine_desc"] > 0
+
+
+@pytest.mark.parametrize("preset", ["strict_ds", "partial_ds", "partial_ds_dustbin"])
+def test_sinkhorn_temperature_comes_from_config(preset: str) -> None:
+    cfg = compose("train", [f"model={preset}", "model.matching.temperature=0.1", "logger=none",
+                            "paths.run_dir=/tmp/unused"])
+    assert build_model(cfg).matching.formulation.temperature == pytest.approx(0.1)

@@ -5,5 +5,7 @@ defaults:
 
 _target_: dmm_align.models.matching.matchers.StrictDSMatching
 iterations: 100
+# fixed divisor of the fine scores before Sinkhorn (< 1 sharpens)
+temperature: 1.0
 extraction_threshold: 0.1
 num_candidates: 4

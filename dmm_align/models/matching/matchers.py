@@ -304,16 +304,22 @@ class MutualTopKMatching(CoarseToFineMatching):
 class StrictDSMatching(CoarseToFineMatching):
     """Strict doubly stochastic: balanced log-space Sinkhorn, no dustbin."""
 
-    def __init__(self, coarse: CoarseMatching, iterations: int = 100, extraction_threshold: float = 0.1, **kwargs) -> None:
-        super().__init__(coarse, StrictDS(iterations=iterations), extraction_threshold, **kwargs)
+    def __init__(
+        self, coarse: CoarseMatching, iterations: int = 100, temperature: float = 1.0,
+        extraction_threshold: float = 0.1, **kwargs,
+    ) -> None:
+        super().__init__(coarse, StrictDS(iterations, temperature), extraction_threshold, **kwargs)
 
 
 @AXES["matching"].register("partial_ds")
 class PartialDSMatching(CoarseToFineMatching):
     """Partial doubly stochastic: row and column marginals <= 1, no dustbin."""
 
-    def __init__(self, coarse: CoarseMatching, iterations: int = 100, extraction_threshold: float = 0.1, **kwargs) -> None:
-        super().__init__(coarse, PartialDS(iterations=iterations), extraction_threshold, **kwargs)
+    def __init__(
+        self, coarse: CoarseMatching, iterations: int = 100, temperature: float = 1.0,
+        extraction_threshold: float = 0.1, **kwargs,
+    ) -> None:
+        super().__init__(coarse, PartialDS(iterations, temperature), extraction_threshold, **kwargs)
 
 
 @AXES["matching"].register("partial_ds_dustbin")
@@ -321,10 +327,11 @@ class PartialDSDustbinMatching(CoarseToFineMatching):
     """Partial doubly stochastic with a learnable SuperGlue-style dustbin row and column."""
 
     def __init__(
-        self, coarse: CoarseMatching, iterations: int = 100, init_alpha: float = 1.0,
+        self, coarse: CoarseMatching, iterations: int = 100, init_alpha: float = 1.0, temperature: float = 1.0,
         extraction_threshold: float = 0.1, **kwargs,
     ) -> None:
-        super().__init__(coarse, PartialDSDustbin(iterations=iterations, init_alpha=init_alpha), extraction_threshold, **kwargs)
+        formulation = PartialDSDustbin(iterations, init_alpha, temperature)
+        super().__init__(coarse, formulation, extraction_threshold, **kwargs)
 
 
 @AXES["matching"].register("random_in_patches")
