@@ -398,7 +398,8 @@ def test_random_assignment_is_one_real_column_per_row() -> None:
     again = RandomAssignment(seed=3)(scores, row_mask, col_mask)
     assert torch.equal(first.weights, again.weights)
     has_col = row_mask & col_mask.any(1, keepdim=True)
-    torch.testing.assert_close(first.weights.sum(2), has_col.float())
-    assert (first.weights[~first.entry_mask] == 0).all()
+    assert torch.equal((first.weights > 0).sum(2), has_col.long())
+    assert (first.weights[~first.entry_mask] == 0).all() and first.weights.max() <= 1
     row, col, patch, weight = extract_matches(first, 0.0)
-    assert len(row) == int(has_col.sum()) and (weight == 1).all()
+    assert len(row) == int(has_col.sum()) and (weight > 0).all()
+    assert weight.unique().numel() > 1  # random confidences: a cap per sample keeps a random subset

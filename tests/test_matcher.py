@@ -13,7 +13,7 @@ from dmm_align.config import compose
 from dmm_align.geometry import apply_transform, backproject, pixel_grid, project
 from dmm_align.models.features import ImageFeatures
 from dmm_align.models.matching.coarse import CoarseMatching, overlap_circle_loss
-from dmm_align.models.matching.matchers import FineMatches, fine_diagnostics
+from dmm_align.models.matching.matchers import FineMatches, fine_diagnostics, strongest_per_sample
 from dmm_align.models.matching.losses import correspondence_circle_loss
 from dmm_align.models.matching.patches import (
     fine_pixel_geometry,
@@ -64,16 +64,19 @@ def test_network_to_original_inverts_the_resize() -> None:
     assert torch.allclose(network_to_original(torch.tensor([[0.0, 0.0]]), scale), torch.tensor([[0.5, 0.5]]))
 
 
-def test_local_ground_truth_is_mutual_and_thresholded() -> None:
+@pytest.mark.parametrize("mutual", [False, True])
+def test_local_ground_truth_is_nearest_and_thresholded(mutual: bool) -> None:
     pixel_points = torch.tensor([[[0.0, 0, 2], [0.1, 0, 2], [0.5, 0, 2]]])
     points = torch.tensor([[[0.0, 0, 2.01], [0.11, 0, 2], [0.105, 0, 2]]])
     pixels = torch.tensor([[[10.0, 10], [40, 10], [200, 10]]])
     projected = torch.tensor([[[10.0, 10], [41, 10], [40, 10]]])
     gt_col, gt_row = local_ground_truth(
-        pixels, pixel_points, torch.ones(1, 3, dtype=torch.bool), points, projected, torch.ones(1, 3, dtype=torch.bool)
+        pixels, pixel_points, torch.ones(1, 3, dtype=torch.bool), points, projected,
+        torch.ones(1, 3, dtype=torch.bool), mutual=mutual,
     )
     assert gt_col.tolist() == [[0, 2, 3]]  # row 2 is too far: dustbin (n = 3)
-    assert gt_row.tolist() == [[0, 3, 1]]  # column 1 loses to column 2 for row 1
+    # column 1's nearest pixel is row 1, whose nearest point is column 2: matched unless mutual is required
+    assert gt_row.tolist() == ([[0, 3, 1]] if mutual else [[0, 1, 1]])
 
 
 def test_coarse_selection_is_mutual_with_fallback() -> None:
@@ -241,3 +244,41 @@ def test_sinkhorn_temperature_comes_from_config(preset: str) -> None:
     cfg = compose("train", [f"model={preset}", "model.matching.temperature=0.1", "logger=none",
                             "paths.run_dir=/tmp/unused"])
     assert build_model(cfg).matching.formulation.temperature == pytest.approx(0.1)
+
+
+def test_strongest_per_sample_keeps_each_samples_top_weights() -> None:
+    weights = torch.tensor([0.2, 0.9, 0.4, 0.4, 0.8, 0.1, 0.3])
+    batch = torch.tensor([1, 0, 1, 1, 0, 0, 2])
+    keep = strongest_per_sample(weights, batch, 2)
+    # sample 0 keeps 0.9 and 0.8; sample 1 keeps the two 0.4s over 0.2 (ties: the earlier first); sample 2 has one
+    assert keep.tolist() == [False, True, True, True, True, False, True]
+    assert strongest_per_sample(weights, batch, 1).sum() == 3
+    assert strongest_per_sample(torch.zeros(0), torch.zeros(0, dtype=torch.long), 4).shape == (0,)
+
+
+def test_max_correspondences_caps_each_sample() -> None:
+    model, cfg = _model("cpu", "partial_ds_dustbin")
+    model.eval()
+    model.matching.extraction_threshold = 0.0
+    model.matching.formulation.alpha.data.fill_(-50.0)  # an untrained dustbin would win every row
+    batch = plane_batch(cfg.scale.image_height, cfg.scale.image_width)
+    with torch.no_grad():
+        everything = model.matching(batch, model.image_backbone(batch.image),
+                                    model.point_backbone(batch.points, batch.lengths)).correspondences
+        model.matching.max_correspondences = 50
+        capped = model.matching(batch, model.image_backbone(batch.image),
+                                model.point_backbone(batch.points, batch.lengths)).correspondences
+    assert len(everything) > 50 and len(capped) == 50
+    assert capped.weights.min() >= everything.weights.sort(descending=True).values[49] - 1e-6
+
+
+def test_train_min_overlap_filters_the_sampled_patch_pairs() -> None:
+    model, cfg = _model("cpu", "partial_ds_dustbin")
+    model.train()
+    batch = plane_batch(cfg.scale.image_height, cfg.scale.image_width)
+    feats = model.image_backbone(batch.image), model.point_backbone(batch.points, batch.lengths)
+    every = model.matching(batch, *feats)
+    model.matching.coarse.train_min_overlap = 0.999  # no pair overlaps this much: no fine rows, finite losses
+    none = model.matching(batch, *feats)
+    assert every.fine.scores.shape[0] > 0 and none.fine.scores.shape[0] == 0
+    assert all(torch.isfinite(value) for value in none.losses.values())

@@ -14,3 +14,5 @@ topk: 3
 threshold: 0.2
 fallback_pairs: 96
 max_train_pairs: 128
+# GT patch pairs sampled for the fine stage need an overlap ratio above this
+train_min_overlap: 0.0

@@ -6,6 +6,8 @@ defaults:
 _target_: dmm_align.models.matching.matchers.MutualTopKMatching
 k: 1
 threshold: 0.75
+# per sample, keep only this many highest-weight correspondences (null: all)
+max_correspondences: null
 num_candidates: 4
 # 2D3D-MATR's own fine loss: a circle loss over 256 GT correspondences sampled across the whole pair
 # (term fine_desc), beside the per-patch-pair circle loss of the formulation (term fine)

@@ -8,4 +8,6 @@ iterations: 100
 # fixed divisor of the fine scores before Sinkhorn (< 1 sharpens)
 temperature: 1.0
 extraction_threshold: 0.1
+# per sample, keep only this many highest-weight correspondences (null: all)
+max_correspondences: null
 num_candidates: 4

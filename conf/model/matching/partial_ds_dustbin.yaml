@@ -9,4 +9,6 @@ iterations: 100
 temperature: 1.0
 init_alpha: 1.0
 extraction_threshold: 0.1
+# per sample, keep only this many highest-weight correspondences (null: all)
+max_correspondences: null
 num_candidates: 4

@@ -5,4 +5,6 @@ defaults:
 
 _target_: dmm_align.models.matching.matchers.RandomInPatchesMatching
 seed: ${seed}
+# per sample, keep only this many correspondences, a random subset (null: all)
+max_correspondences: null
 num_candidates: 4

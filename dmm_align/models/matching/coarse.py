@@ -98,6 +98,9 @@ class CoarseMatching(nn.Module):
         threshold: cosine similarity a selected pair needs (2D3D-MATR: 0.75 on 7-Scenes... on distances).
         fallback_pairs: when mutual top-k gives fewer pairs, the best this many by similarity (2D3D-MATR: 96).
         max_train_pairs: GT patch pairs sampled for the fine stage during training.
+        train_min_overlap: only GT patch pairs whose overlap ratio exceeds this are sampled for the fine
+            stage (GeoTransformer's target generator: 0.1). At 0 every touching pair qualifies, and most rows
+            of a barely overlapping pair have no GT point, so the fine loss sees few positives.
     """
 
     def __init__(
@@ -115,6 +118,7 @@ class CoarseMatching(nn.Module):
         threshold: float = 0.2,
         fallback_pairs: int = 96,
         max_train_pairs: int = 128,
+        train_min_overlap: float = 0.0,
     ) -> None:
         super().__init__()
         self.img_in = nn.Linear(img_dim, hidden_dim)
@@ -131,6 +135,9 @@ class CoarseMatching(nn.Module):
         self.threshold = threshold
         self.fallback_pairs = fallback_pairs
         self.max_train_pairs = max_train_pairs
+        if not 0.0 <= train_min_overlap < 1.0:
+            raise ValueError(f"train_min_overlap must be in [0, 1), got {train_min_overlap}")
+        self.train_min_overlap = train_min_overlap
 
     def forward(self, img_tokens: Tensor, img_coords: Tensor, pcd_tokens: Tensor, pcd_coords: Tensor) -> CoarseOutput:
         """Matches one sample.

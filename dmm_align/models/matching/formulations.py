@@ -552,8 +552,9 @@ class PartialDSDustbin(_SinkhornFormulation):
 class RandomAssignment(FineFormulation):
     """Chance at the fine level: each real row takes one uniformly random real column, weight 1.
 
-    The draws come from a CPU generator seeded with ``seed + call index``, so a run is reproducible.
-    Loss: 0 (nothing to learn).
+    Each chosen entry's weight is a second uniform draw in (0, 1], so a cap on the correspondences per sample
+    (``max_correspondences``) keeps a random subset. The draws come from a CPU generator seeded with
+    ``seed + call index``, so a run is reproducible. Loss: 0 (nothing to learn).
     """
 
     def __init__(self, seed: int = 0) -> None:
@@ -570,7 +571,8 @@ class RandomAssignment(FineFormulation):
         if scores.shape[2] > 0:
             selected.scatter_(2, torch.where(entry, noise, -1.0).argmax(2, keepdim=True), True)
         selected &= entry
-        return _assemble_hard(selected, selected.to(scores.dtype), row_mask, col_mask, scores)
+        confidence = 1 - torch.rand(scores.shape[:2], generator=generator, dtype=scores.dtype).to(scores.device)
+        return _assemble_hard(selected, selected * confidence[:, :, None], row_mask, col_mask, scores)
 
     def loss(self, assignment: FineAssignment, gt_col: Tensor, gt_row: Tensor) -> Tensor:
         return assignment.weights.new_zeros(())

@@ -47,6 +47,7 @@ from dmm_align.types import Correspondences, MatchingOutput, PairBatch, PatchPai
 __all__ = [
     "FineMatches",
     "fine_diagnostics",
+    "strongest_per_sample",
     "CoarseToFineMatching",
     "MutualTopKMatching",
     "StrictDSMatching",
@@ -110,9 +111,13 @@ class CoarseToFineMatching(Matching):
         coarse: the coarse matching module.
         formulation: the fine formulation.
         extraction_threshold: a row's best entry becomes a correspondence when its weight reaches this.
+        max_correspondences: when set, each sample keeps only its this many highest-weight correspondences
+            (ties keep the earlier patch pair), so the pose solver sees the formulation's most confident matches.
         cosine_scores: fine scores are cosine similarities (hard matching) instead of scaled dot products.
         num_candidates: k, each row's candidates exposed for refinement.
         distance_3d, distance_2d: ground-truth correspondence thresholds (metres, original pixels).
+        gt_mutual: the fine GT assignment keeps only mutual nearest neighbours (one-to-one); by default
+            every pixel takes its nearest point within the thresholds (:func:`local_ground_truth`).
         descriptor_correspondences: M; when > 0, training adds 2D3D-MATR's fine loss as the term
             ``fine_desc``: a circle loss over M GT pixel-point correspondences sampled over the whole pair
             (:func:`correspondence_circle_loss`), whose negatives lie anywhere in the scene. The formulation's
@@ -126,10 +131,12 @@ class CoarseToFineMatching(Matching):
         coarse: CoarseMatching,
         formulation: FineFormulation,
         extraction_threshold: float,
+        max_correspondences: int | None = None,
         cosine_scores: bool = False,
         num_candidates: int = 4,
         distance_3d: float = 0.0375,
         distance_2d: float = 8.0,
+        gt_mutual: bool = False,
         descriptor_correspondences: int = 0,
         descriptor_negative_3d: float = 0.1,
         descriptor_negative_2d: float = 12.0,
@@ -137,13 +144,17 @@ class CoarseToFineMatching(Matching):
         super().__init__()
         if descriptor_correspondences < 0:
             raise ValueError(f"descriptor_correspondences must be >= 0, got {descriptor_correspondences}")
+        if max_correspondences is not None and max_correspondences < 1:
+            raise ValueError(f"max_correspondences must be >= 1 or null, got {max_correspondences}")
         self.coarse = coarse
         self.formulation = formulation
         self.extraction_threshold = extraction_threshold
+        self.max_correspondences = max_correspondences
         self.cosine_scores = cosine_scores
         self.num_candidates = num_candidates
         self.distance_3d = distance_3d
         self.distance_2d = distance_2d
+        self.gt_mutual = gt_mutual
         self.descriptor_correspondences = descriptor_correspondences
         self.descriptor_negative_3d = descriptor_negative_3d
         self.descriptor_negative_2d = descriptor_negative_2d
@@ -188,7 +199,7 @@ class CoarseToFineMatching(Matching):
                     descriptor_losses.append(self._descriptor_loss(
                         batch, b, img_feats.feats_f[b], pcd_feats.feats_f[f0:f1], pcd_feats.points_f[f0:f1], geometries[b]
                     ))
-                keep = node_valid[gt.node]
+                keep = node_valid[gt.node] & (gt.overlap > self.coarse.train_min_overlap)
                 order = torch.randperm(int(keep.sum()), device=keep.device)[: self.coarse.max_train_pairs]
                 img_patch, node = gt.img_patch[keep][order], gt.node[keep][order]
             else:
@@ -248,7 +259,8 @@ class CoarseToFineMatching(Matching):
             cam = apply_transform(points, batch.cloud_to_image[selection.batch])
             projected, _ = project(cam, batch.intrinsics[selection.batch])
             gt_col, gt_row = local_ground_truth(
-                pixels, lifted, valid, points, projected, col_mask, self.distance_3d, self.distance_2d
+                pixels, lifted, valid, points, projected, col_mask, self.distance_3d, self.distance_2d,
+                self.gt_mutual,
             )
         k = min(self.num_candidates, scores.shape[-1])
         topk_index, topk_logits, topk_weights, dustbin = topk_candidates(assignment, scores, k)
@@ -259,12 +271,41 @@ class CoarseToFineMatching(Matching):
 
     def _extract(self, fine: FineMatches, pcd_feats: PointFeatures) -> Correspondences:
         row, col, pair, weight = extract_matches(fine.assignment, self.extraction_threshold)
+        if self.max_correspondences is not None:
+            keep = strongest_per_sample(weight.detach(), fine.pair_batch[pair], self.max_correspondences)
+            row, col, pair, weight = row[keep], col[keep], pair[keep], weight[keep]
         return Correspondences(
             pixels=fine.pixels[pair, row],
             points=fine.points[pair, col],
             weights=weight,
             batch_index=fine.pair_batch[pair],
         )
+
+
+def strongest_per_sample(weights: Tensor, batch_index: Tensor, k: int) -> Tensor:
+    """Which entries are among their sample's k highest weights.
+
+    Args:
+        weights: (K,) weights.
+        batch_index: (K,) sample of each entry.
+        k: entries kept per sample.
+
+    Returns:
+        (K,) bool mask; among equal weights the earlier entries are kept.
+
+    Example:
+        >>> strongest_per_sample(torch.tensor([0.1, 0.9, 0.5, 0.7]), torch.tensor([0, 0, 0, 1]), 2).tolist()
+        [False, True, True, True]
+    """
+    order = torch.argsort(weights, descending=True, stable=True)
+    order = order[torch.argsort(batch_index[order], stable=True)]  # by sample, then by weight
+    sorted_batch = batch_index[order]
+    counts = torch.bincount(sorted_batch)
+    starts = counts.cumsum(0) - counts
+    rank = torch.arange(order.shape[0], device=weights.device) - starts[sorted_batch]
+    keep = torch.zeros_like(weights, dtype=torch.bool)
+    keep[order[rank < k]] = True
+    return keep
 
 
 @torch.no_grad()

@@ -254,8 +254,15 @@ def local_ground_truth(
     point_mask: Tensor,
     distance_3d: float = 0.0375,
     distance_2d: float = 8.0,
+    mutual: bool = False,
 ) -> tuple[Tensor, Tensor]:
-    """One-to-one GT assignment inside each patch pair: mutual nearest neighbours within the thresholds.
+    """GT assignment inside each patch pair: nearest neighbours within the thresholds.
+
+    Each row's GT column is its nearest patch point within ``distance_3d`` in 3D and ``distance_2d`` in the
+    image, each column's GT row its nearest such pixel. Fine pixels are denser than points (at the ``cpu``
+    scale about three pixels per point spacing), so several rows can share a column; with ``mutual`` only
+    mutual nearest neighbours count (one-to-one, as SuperGlue's keypoints), which labels the neighbours of
+    a matched pixel unmatched although their point lies within the thresholds.
 
     Args:
         pixels: (P, m, 2) original-resolution fine pixels.
@@ -264,6 +271,7 @@ def local_ground_truth(
         points: (P, n, 3) patch points.
         points_projected: (P, n, 2) the points projected with the GT pose.
         point_mask: (P, n) real patch points.
+        mutual: keep only mutual nearest neighbours.
 
     Returns:
         gt_col: (P, m) the GT column of each row, n for none.
@@ -278,12 +286,13 @@ def local_ground_truth(
     best_row = dist.argmin(dim=1)
     has_col = torch.isfinite(dist.min(dim=2).values)
     has_row = torch.isfinite(dist.min(dim=1).values)
-    rows = torch.arange(num_rows, device=pixels.device)[None].expand_as(best_col)
-    mutual_col = has_col & (best_row.gather(1, best_col) == rows)
-    gt_col = torch.where(mutual_col, best_col, torch.full_like(best_col, num_cols))
-    cols = torch.arange(num_cols, device=pixels.device)[None].expand_as(best_row)
-    mutual_row = has_row & (best_col.gather(1, best_row) == cols)
-    gt_row = torch.where(mutual_row, best_row, torch.full_like(best_row, num_rows))
+    if mutual:
+        rows = torch.arange(num_rows, device=pixels.device)[None].expand_as(best_col)
+        has_col = has_col & (best_row.gather(1, best_col) == rows)
+        cols = torch.arange(num_cols, device=pixels.device)[None].expand_as(best_row)
+        has_row = has_row & (best_col.gather(1, best_row) == cols)
+    gt_col = torch.where(has_col, best_col, torch.full_like(best_col, num_cols))
+    gt_row = torch.where(has_row, best_row, torch.full_like(best_row, num_rows))
     return gt_col, gt_row
 
 
