@@ -351,8 +351,10 @@ def test_extract_matches_rules() -> None:
     row, col, patch, weight = extract_matches(_assignment(weights, row_mask, col_mask, dustbin, True), 0.3)
     assert row.tolist() == [0] and col.tolist() == [0] and patch.tolist() == [0]
     torch.testing.assert_close(weight, torch.tensor([0.60]))
-    # without a dustbin the unmatched mass does not veto: row 2 is kept
+    # without a dustbin, or with the veto off, the unmatched mass does not veto: row 2 is kept
     row, col, patch, weight = extract_matches(_assignment(weights, row_mask, col_mask, dustbin, False), 0.3)
+    assert row.tolist() == [0, 2] and col.tolist() == [0, 1]
+    row, col, patch, weight = extract_matches(_assignment(weights, row_mask, col_mask, dustbin, True), 0.3, False)
     assert row.tolist() == [0, 2] and col.tolist() == [0, 1]
 
 

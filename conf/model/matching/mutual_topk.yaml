@@ -8,6 +8,8 @@ k: 1
 threshold: 0.75
 # per sample, keep only this many highest-weight correspondences (null: all)
 max_correspondences: null
+# with a dustbin, drop rows whose dustbin mass exceeds their best entry
+reject_dustbin_rows: true
 num_candidates: 4
 # 2D3D-MATR's own fine loss: a circle loss over 256 GT correspondences sampled across the whole pair
 # (term fine_desc), beside the per-patch-pair circle loss of the formulation (term fine)

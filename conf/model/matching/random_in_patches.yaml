@@ -7,4 +7,6 @@ _target_: dmm_align.models.matching.matchers.RandomInPatchesMatching
 seed: ${seed}
 # per sample, keep only this many correspondences, a random subset (null: all)
 max_correspondences: null
+# with a dustbin, drop rows whose dustbin mass exceeds their best entry
+reject_dustbin_rows: true
 num_candidates: 4

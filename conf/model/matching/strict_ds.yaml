@@ -10,4 +10,6 @@ temperature: 1.0
 extraction_threshold: 0.1
 # per sample, keep only this many highest-weight correspondences (null: all)
 max_correspondences: null
+# with a dustbin, drop rows whose dustbin mass exceeds their best entry
+reject_dustbin_rows: true
 num_candidates: 4

@@ -582,15 +582,19 @@ class RandomAssignment(FineFormulation):
 # readers shared by every formulation
 
 
-def extract_matches(assignment: FineAssignment, threshold: float) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+def extract_matches(
+    assignment: FineAssignment, threshold: float, reject_dustbin_rows: bool = True
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """The one extraction rule: each real row's best real column, kept when its weight is high enough.
 
     A row's best entry (largest inner ``log_assignment``) is kept when it is a real entry, its weight is
-    > 0 and >= ``threshold`` and, with a dustbin, it beats the row's dustbin mass.
+    > 0 and >= ``threshold`` and, with a dustbin and ``reject_dustbin_rows``, it beats the row's dustbin mass.
 
     Args:
         assignment: a formulation's output.
         threshold: minimal weight.
+        reject_dustbin_rows: drop rows whose dustbin mass exceeds their best entry. Off, the dustbin still
+            lowers the weights it takes mass from, so a ranking by weight keeps the rows it claims least.
 
     Returns:
         row: (K,) row index in its patch pair.
@@ -615,7 +619,7 @@ def extract_matches(assignment: FineAssignment, threshold: float) -> tuple[Tenso
     weight = assignment.weights.gather(2, best_col[:, :, None]).squeeze(2)  # (P, m)
     keep = assignment.row_mask & assignment.col_mask.gather(1, best_col)
     keep = keep & (weight > 0) & (weight >= threshold)
-    if assignment.has_dustbin:
+    if assignment.has_dustbin and reject_dustbin_rows:
         keep = keep & (best_log > la[:, :num_rows, num_cols])
     patch, row = keep.nonzero(as_tuple=True)
     return row, best_col[patch, row], patch, weight[patch, row]

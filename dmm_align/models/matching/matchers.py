@@ -111,6 +111,8 @@ class CoarseToFineMatching(Matching):
         coarse: the coarse matching module.
         formulation: the fine formulation.
         extraction_threshold: a row's best entry becomes a correspondence when its weight reaches this.
+        reject_dustbin_rows: with a dustbin, a row whose dustbin mass exceeds its best entry gives no
+            correspondence (:func:`extract_matches`).
         max_correspondences: when set, each sample keeps only its this many highest-weight correspondences
             (ties keep the earlier patch pair), so the pose solver sees the formulation's most confident matches.
         cosine_scores: fine scores are cosine similarities (hard matching) instead of scaled dot products.
@@ -131,6 +133,7 @@ class CoarseToFineMatching(Matching):
         coarse: CoarseMatching,
         formulation: FineFormulation,
         extraction_threshold: float,
+        reject_dustbin_rows: bool = True,
         max_correspondences: int | None = None,
         cosine_scores: bool = False,
         num_candidates: int = 4,
@@ -149,6 +152,7 @@ class CoarseToFineMatching(Matching):
         self.coarse = coarse
         self.formulation = formulation
         self.extraction_threshold = extraction_threshold
+        self.reject_dustbin_rows = reject_dustbin_rows
         self.max_correspondences = max_correspondences
         self.cosine_scores = cosine_scores
         self.num_candidates = num_candidates
@@ -270,7 +274,7 @@ class CoarseToFineMatching(Matching):
         )
 
     def _extract(self, fine: FineMatches, pcd_feats: PointFeatures) -> Correspondences:
-        row, col, pair, weight = extract_matches(fine.assignment, self.extraction_threshold)
+        row, col, pair, weight = extract_matches(fine.assignment, self.extraction_threshold, self.reject_dustbin_rows)
         if self.max_correspondences is not None:
             keep = strongest_per_sample(weight.detach(), fine.pair_batch[pair], self.max_correspondences)
             row, col, pair, weight = row[keep], col[keep], pair[keep], weight[keep]

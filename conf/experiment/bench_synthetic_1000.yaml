@@ -1,0 +1,34 @@
+# @package _global_
+# The CPU budget of benchmarks/train_matchers.py on the synthetic benchmark, the same for every preset:
+# 1000 steps (about 15 minutes on 2 cores), validation at the end.
+defaults:
+  - override /trainer: cpu
+
+trainer:
+  max_steps: 1000
+  max_epochs: 100
+  # no validation during training; the final weights are validated when training stops
+  check_val_every_n_epoch: null
+  val_check_interval: 1000000
+  log_every_n_steps: 20
+model:
+  optimizer:
+    # the reference lr (1e-4) learns too slowly for this budget; 1e-3 collapses the coarse attention
+    lr: 2.0e-4
+  matching:
+    # a dustbin lowers the weights it claims instead of vetoing rows: early in training it claims nearly
+    # every row, and vetoing leaves too few correspondences for the pose
+    reject_dustbin_rows: false
+    # the pose solver gets each pair's most confident correspondences
+    max_correspondences: 200
+    coarse:
+      max_train_pairs: 64
+      # the fine stage trains on patch pairs that overlap (GeoTransformer's target generator: 0.1)
+      train_min_overlap: 0.1
+  val_ransac_iterations: 1000
+data:
+  max_pairs:
+    val: 16
+    test: 32
+# the protocol's RANSAC iterations for the final test
+test_ransac_iterations: 50000
