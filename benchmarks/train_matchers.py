@@ -178,6 +178,7 @@ def write_readme(records: list[dict[str, Any]]) -> None:
         ("Inference latency, memory and scaling", "latency.md"),
         ("Loss balance at initialization", "loss_balance.md"),
         ("Fine-stage learnability", "fine_learnability.md"),
+        ("Extraction sweep", "extraction_sweep.md"),
     )
     for title, name in sections:
         path = ROOT / "benchmarks" / "results" / name
