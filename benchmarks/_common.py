@@ -14,9 +14,9 @@ import platform
 import subprocess
 import tempfile
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
-__all__ = ["machine_info", "git_commit", "write_json", "markdown_table"]
+__all__ = ["machine_info", "git_commit", "write_json", "append_record", "markdown_table"]
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -84,6 +84,23 @@ def write_json(path: str | Path, payload: Any) -> None:
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+
+
+def append_record(
+    path: str | Path, record: dict[str, Any], replaces: Callable[[dict[str, Any]], bool] | None = None
+) -> list[dict[str, Any]]:
+    """Appends ``record`` to the JSON list at ``path`` (created when absent) and writes it back atomically.
+
+    Records for which ``replaces`` is true are dropped first. Not locked: one writer per file at a time.
+
+    Returns:
+        All records, as written.
+    """
+    path = Path(path)
+    records = json.loads(path.read_text()) if path.is_file() else []
+    records = [r for r in records if replaces is None or not replaces(r)] + [record]
+    write_json(path, records)
+    return records
 
 
 def markdown_table(headers: list[str], rows: list[list[str]]) -> str:

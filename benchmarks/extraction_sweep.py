@@ -13,7 +13,6 @@ them. A benchmark, not a test: which settings to put into a training budget is f
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
@@ -24,7 +23,7 @@ from hydra.utils import instantiate
 from omegaconf import OmegaConf
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import ROOT, git_commit, machine_info, markdown_table, write_json  # noqa: E402
+from _common import ROOT, append_record, git_commit, machine_info, markdown_table  # noqa: E402
 
 from dmm_align.metrics.registration import THRESHOLD_PRESETS, correspondence_residuals  # noqa: E402
 from dmm_align.models.matching.formulations import RandomAssignment  # noqa: E402
@@ -122,9 +121,7 @@ def main() -> int:
     }
     args.out.mkdir(parents=True, exist_ok=True)
     json_path = args.out / "extraction_sweep.json"
-    records = json.loads(json_path.read_text()) if json_path.is_file() else []
-    records.append(record)
-    write_json(json_path, records)
+    records = append_record(json_path, record)
     write_markdown(records, args.out / "extraction_sweep.md")
     for r in rows:
         print(f"{r['source']:7s} threshold {r['threshold']:g} cap {r['cap']}: IR {100 * r['IR']:.2f} % "

@@ -32,7 +32,7 @@ from pathlib import Path
 from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import git_commit, machine_info, markdown_table, write_json  # noqa: E402
+from _common import append_record, git_commit, machine_info, markdown_table  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
@@ -186,9 +186,7 @@ def main() -> int:
         parser.error("--steps and --every must be >= 1")
     record = run(args)
     path = args.out / "fine_learnability.json"
-    records = json.loads(path.read_text()) if path.is_file() else []
-    records.append(record)
-    write_json(path, records)
+    records = append_record(path, record)
     write_markdown(records, args.out / "fine_learnability.md")
     print(f"wrote {path} and fine_learnability.md")
     return 0

@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import git_commit, machine_info, markdown_table, write_json  # noqa: E402
+from _common import append_record, git_commit, machine_info, markdown_table  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
@@ -107,9 +107,7 @@ def main() -> int:
         "machine": machine_info(), "git_commit": git_commit(),
     }
     path = args.out / "loss_balance.json"
-    records = json.loads(path.read_text()) if path.is_file() else []
-    records = [r for r in records if (r["dataset"], r["budget"]) != (args.dataset, args.budget)] + [record]
-    write_json(path, records)
+    records = append_record(path, record, lambda r: (r["dataset"], r["budget"]) == (args.dataset, args.budget))
     write_markdown(records, args.out / "loss_balance.md")
     print(f"wrote {path} and loss_balance.md")
     return 0

@@ -10,7 +10,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from dmm_align.models.matching.losses import circle_loss
+from dmm_align.models.matching.losses import CircleMargins, circle_loss
 
 __all__ = ["FourierEmbedding", "AttentionBlock", "CoarseMatching", "CoarseOutput", "overlap_circle_loss"]
 
@@ -187,11 +187,7 @@ def overlap_circle_loss(
     gt_node: Tensor,
     gt_overlap: Tensor,
     node_valid: Tensor,
-    positive_margin: float = 0.1,
-    negative_margin: float = 1.4,
-    positive_optimal: float = 0.1,
-    negative_optimal: float = 1.4,
-    log_scale: float = 24.0,
+    margins: CircleMargins = CircleMargins(),
     positive_overlap: float = 0.1,
 ) -> Tensor:
     """GeoTransformer's overlap-aware circle loss on patch descriptor distances (:func:`circle_loss`).
@@ -209,7 +205,4 @@ def overlap_circle_loss(
     overlap[gt_img_patch, gt_node] = gt_overlap.to(similarity.dtype)
     positive = (overlap > positive_overlap) & node_valid[None]
     negative = (overlap == 0) & node_valid[None]
-    return circle_loss(
-        distance, positive, negative, torch.sqrt(overlap),
-        positive_margin, negative_margin, positive_optimal, negative_optimal, log_scale,
-    )
+    return circle_loss(distance, positive, negative, torch.sqrt(overlap), margins)

@@ -33,7 +33,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from dmm_align.models.matching.losses import fine_circle_loss
+from dmm_align.models.matching.losses import CircleMargins, fine_circle_loss
 
 __all__ = [
     "FineAssignment",
@@ -369,29 +369,16 @@ class MutualTopK(FineFormulation):
     Args:
         k: mutual top-k.
         threshold: minimal cosine similarity.
-        positive_margin, negative_margin, positive_optimal, negative_optimal, log_scale: circle loss.
+        margins: the circle loss's margins, optima and log scale.
     """
 
-    def __init__(
-        self,
-        k: int = 1,
-        threshold: float = 0.75,
-        positive_margin: float = 0.1,
-        negative_margin: float = 1.4,
-        positive_optimal: float = 0.1,
-        negative_optimal: float = 1.4,
-        log_scale: float = 24.0,
-    ) -> None:
+    def __init__(self, k: int = 1, threshold: float = 0.75, margins: CircleMargins = CircleMargins()) -> None:
         super().__init__()
         if k < 1:
             raise ValueError(f"k must be >= 1, got {k}")
         self.k = k
         self.threshold = threshold
-        self.positive_margin = positive_margin
-        self.negative_margin = negative_margin
-        self.positive_optimal = positive_optimal
-        self.negative_optimal = negative_optimal
-        self.log_scale = log_scale
+        self.margins = margins
 
     def forward(self, scores: Tensor, row_mask: Tensor, col_mask: Tensor) -> FineAssignment:
         entry = row_mask[:, :, None] & col_mask[:, None, :]
@@ -421,10 +408,7 @@ class MutualTopK(FineFormulation):
             1, gt_row.clamp(max=num_rows - 1)[:, None, :], (gt_row < num_rows)[:, None, :]
         )
         positive = (from_rows | from_cols) & entry
-        return fine_circle_loss(
-            assignment.scores, positive, entry & ~positive, self.positive_margin, self.negative_margin,
-            self.positive_optimal, self.negative_optimal, self.log_scale,
-        )
+        return fine_circle_loss(assignment.scores, positive, entry & ~positive, self.margins)
 
 
 class _SinkhornFormulation(FineFormulation):

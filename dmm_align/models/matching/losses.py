@@ -2,11 +2,24 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-__all__ = ["circle_loss", "fine_circle_loss", "correspondence_circle_loss"]
+__all__ = ["CircleMargins", "circle_loss", "fine_circle_loss", "correspondence_circle_loss"]
+
+
+@dataclass(frozen=True)
+class CircleMargins:
+    """Circle-loss margins m_p / m_n, optima o_p / o_n and log scale s (2D3D-MATR's and GeoTransformer's)."""
+
+    positive_margin: float = 0.1
+    negative_margin: float = 1.4
+    positive_optimal: float = 0.1
+    negative_optimal: float = 1.4
+    log_scale: float = 24.0
 
 
 def circle_loss(
@@ -14,11 +27,7 @@ def circle_loss(
     positive: Tensor,
     negative: Tensor,
     positive_scale: Tensor | None = None,
-    positive_margin: float = 0.1,
-    negative_margin: float = 1.4,
-    positive_optimal: float = 0.1,
-    negative_optimal: float = 1.4,
-    log_scale: float = 24.0,
+    margins: CircleMargins = CircleMargins(),
 ) -> Tensor:
     """Circle loss over the last two dimensions, anchored on rows and on columns.
 
@@ -32,17 +41,19 @@ def circle_loss(
         positive: (*, M, N) positive pairs.
         negative: (*, M, N) negative pairs.
         positive_scale: (*, M, N) per-positive weights w_p (e.g. sqrt of the overlap); 1 when None.
+        margins: m_p, m_n, o_p, o_n and s.
 
     Returns:
         A scalar (0, still attached to ``distance``, when there is no anchor).
     """
     large_negative = torch.finfo(distance.dtype).min / 16
-    pos_weight = (distance - positive_optimal).clamp_min(0.0).detach()
+    log_scale = margins.log_scale
+    pos_weight = (distance - margins.positive_optimal).clamp_min(0.0).detach()
     if positive_scale is not None:
         pos_weight = pos_weight * positive_scale
-    neg_weight = (negative_optimal - distance).clamp_min(0.0).detach()
-    pos_logit = torch.where(positive, log_scale * pos_weight * (distance - positive_margin), large_negative)
-    neg_logit = torch.where(negative, log_scale * neg_weight * (negative_margin - distance), large_negative)
+    neg_weight = (margins.negative_optimal - distance).clamp_min(0.0).detach()
+    pos_logit = torch.where(positive, log_scale * pos_weight * (distance - margins.positive_margin), large_negative)
+    neg_logit = torch.where(negative, log_scale * neg_weight * (margins.negative_margin - distance), large_negative)
     sides = []
     for dim in (-1, -2):
         anchor = positive.any(dim) & negative.any(dim)
@@ -55,11 +66,7 @@ def fine_circle_loss(
     cosine: Tensor,
     positive: Tensor,
     negative: Tensor,
-    positive_margin: float = 0.1,
-    negative_margin: float = 1.4,
-    positive_optimal: float = 0.1,
-    negative_optimal: float = 1.4,
-    log_scale: float = 24.0,
+    margins: CircleMargins = CircleMargins(),
 ) -> Tensor:
     """Circle loss on the squared feature distance d = 2 - 2 cos of unit features (:func:`circle_loss`).
 
@@ -71,10 +78,7 @@ def fine_circle_loss(
     Returns:
         A scalar (0 when there is no anchor).
     """
-    return circle_loss(
-        2.0 - 2.0 * cosine, positive, negative, None,
-        positive_margin, negative_margin, positive_optimal, negative_optimal, log_scale,
-    )
+    return circle_loss(2.0 - 2.0 * cosine, positive, negative, None, margins)
 
 
 def correspondence_circle_loss(
@@ -88,11 +92,7 @@ def correspondence_circle_loss(
     positive_radius_2d: float = 8.0,
     negative_radius_3d: float = 0.1,
     negative_radius_2d: float = 12.0,
-    positive_margin: float = 0.1,
-    negative_margin: float = 1.4,
-    positive_optimal: float = 0.1,
-    negative_optimal: float = 1.4,
-    log_scale: float = 24.0,
+    margins: CircleMargins = CircleMargins(),
 ) -> Tensor:
     """2D3D-MATR's fine loss: a circle loss over M sampled GT pixel-point correspondences of one pair.
 
@@ -108,6 +108,7 @@ def correspondence_circle_loss(
         img_pixels: (M, 2) the pixels (original resolution).
         pcd_points: (M, 3) the points (cloud frame).
         pcd_pixels: (M, 2) the points projected with the GT pose.
+        margins: the circle loss's margins, optima and log scale.
 
     Returns:
         A scalar (0, attached, when there is no anchor).
@@ -117,6 +118,4 @@ def correspondence_circle_loss(
     positive = (dist_3d < positive_radius_3d) & (dist_2d < positive_radius_2d)
     negative = (dist_3d > negative_radius_3d) | (dist_2d > negative_radius_2d)
     cosine = F.normalize(img_feats, dim=-1) @ F.normalize(pcd_feats, dim=-1).T
-    return fine_circle_loss(
-        cosine, positive, negative, positive_margin, negative_margin, positive_optimal, negative_optimal, log_scale
-    )
+    return fine_circle_loss(cosine, positive, negative, margins)
