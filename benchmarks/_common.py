@@ -16,7 +16,7 @@ import tempfile
 from pathlib import Path
 from typing import Any, Callable
 
-__all__ = ["machine_info", "git_commit", "write_json", "append_record", "markdown_table"]
+__all__ = ["machine_info", "git_commit", "write_json", "append_record", "markdown_table", "model_for_training"]
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -120,3 +120,19 @@ def markdown_table(headers: list[str], rows: list[list[str]]) -> str:
         if len(row) != len(headers):
             raise ValueError(f"row {row!r} has {len(row)} cells for {len(headers)} headers")
     return "\n".join([line(headers), line(["---"] * len(headers)), *(line(row) for row in rows)])
+
+
+def model_for_training(cfg: Any) -> tuple[Any, Any]:
+    """The datamodule (set up for fitting) and the model of a composed train config, the point backbone's
+    neighbour caps calibrated on the training clouds as ``dmm-align train`` does at fit start."""
+    from hydra.utils import instantiate
+
+    from dmm_align.tasks import build_model
+
+    datamodule = instantiate(cfg.data, _convert_="partial")
+    datamodule.setup("fit")
+    model = build_model(cfg)
+    calibrate = getattr(model.point_backbone, "calibrate", None)
+    if calibrate is not None:
+        calibrate(datamodule.dataset("train").points_iter(limit=200))
+    return datamodule, model

@@ -32,7 +32,7 @@ from pathlib import Path
 from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import append_record, git_commit, machine_info, markdown_table  # noqa: E402
+from _common import append_record, git_commit, machine_info, markdown_table, model_for_training  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
@@ -79,7 +79,6 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     from hydra.utils import instantiate
 
     from dmm_align.config import compose
-    from dmm_align.tasks import build_model
 
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
@@ -89,12 +88,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         *[f"model.loss_weights.{item}" for item in args.loss_weights], *args.overrides,
     ]
     cfg = compose("train", overrides)
-    datamodule = instantiate(cfg.data, _convert_="partial")
-    datamodule.setup("fit")
-    model = build_model(cfg)
-    calibrate = getattr(model.point_backbone, "calibrate", None)
-    if calibrate is not None:
-        calibrate(datamodule.dataset("train").points_iter(limit=200))
+    datamodule, model = model_for_training(cfg)
     optimizer = instantiate(cfg.model.optimizer)(params=[p for p in model.parameters() if p.requires_grad])
     loader = iter(datamodule.train_dataloader())
     model.train()

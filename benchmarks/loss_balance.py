@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import append_record, git_commit, machine_info, markdown_table  # noqa: E402
+from _common import append_record, git_commit, machine_info, markdown_table, model_for_training  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
@@ -31,22 +31,15 @@ PRESETS = ["matr_baseline", "strict_ds", "partial_ds", "partial_ds_dustbin", "ch
 def term_gradient_norms(dataset: str, budget: str, preset: str, batches: int, out: Path) -> dict[str, float]:
     """Mean over ``batches`` of each loss term's encoder-gradient norm for a fresh ``preset``."""
     import torch
-    from hydra.utils import instantiate
 
     from dmm_align.config import compose
-    from dmm_align.tasks import build_model
 
     torch.manual_seed(0)
     cfg = compose("train", [
         f"data={dataset}", f"model={preset}", f"experiment={budget}", "logger=none", "data.progress=false",
         "paths.run_dir=" + str(out / ".loss_balance_run"),
     ])
-    datamodule = instantiate(cfg.data, _convert_="partial")
-    datamodule.setup("fit")
-    model = build_model(cfg)
-    calibrate = getattr(model.point_backbone, "calibrate", None)
-    if calibrate is not None:
-        calibrate(datamodule.dataset("train").points_iter(limit=200))
+    datamodule, model = model_for_training(cfg)
     shared = [p for p in [*model.image_backbone.parameters(), *model.point_backbone.parameters()] if p.requires_grad]
     model.train()
     norms: dict[str, list[float]] = {}
