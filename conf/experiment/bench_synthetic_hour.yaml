@@ -1,8 +1,8 @@
 # @package _global_
-# bench_synthetic_1000 with three times the steps (3000, about 45 minutes on 2 cores) and validation every
+# bench_synthetic_1000_top100 with three times the steps (3000, about 45 minutes on 2 cores) and validation every
 # 1000: what a longer budget changes.
 defaults:
-  - bench_synthetic_1000
+  - bench_synthetic_1000_top100
   - _self_
 
 trainer:

@@ -5,7 +5,8 @@ defaults:
 
 _target_: dmm_align.models.matching.matchers.MutualTopKMatching
 k: 1
-threshold: 0.75
+# minimal cosine of a mutual match (2D3D-MATR: 0.75)
+extraction_threshold: 0.75
 # per sample, keep only this many highest-weight correspondences (null: all)
 max_correspondences: null
 # with a dustbin, drop rows whose dustbin mass exceeds their best entry

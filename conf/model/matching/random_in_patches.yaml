@@ -5,6 +5,8 @@ defaults:
 
 _target_: dmm_align.models.matching.matchers.RandomInPatchesMatching
 seed: ${seed}
+# weights are uniform in (0, 1]: 0 keeps every row
+extraction_threshold: 0.0
 # per sample, keep only this many correspondences, a random subset (null: all)
 max_correspondences: null
 # with a dustbin, drop rows whose dustbin mass exceeds their best entry

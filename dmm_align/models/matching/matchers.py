@@ -338,11 +338,15 @@ def fine_diagnostics(fine: FineMatches) -> dict[str, Tensor]:
 
 @AXES["matching"].register("mutual_topk")
 class MutualTopKMatching(CoarseToFineMatching):
-    """2D3D-MATR-style hard matching: mutual top-k on fine cosine similarity, circle-loss trained."""
+    """2D3D-MATR-style hard matching: mutual top-k on fine cosine similarity, circle-loss trained.
 
-    def __init__(self, coarse: CoarseMatching, k: int = 1, threshold: float = 0.75, **kwargs) -> None:
-        super().__init__(coarse, MutualTopK(k=k, threshold=threshold), extraction_threshold=threshold,
-                         cosine_scores=True, **kwargs)
+    ``extraction_threshold`` is the minimal cosine of a mutual match (the same key as the other formulations'
+    minimal weight, so one override changes every preset's extraction).
+    """
+
+    def __init__(self, coarse: CoarseMatching, k: int = 1, extraction_threshold: float = 0.75, **kwargs) -> None:
+        super().__init__(coarse, MutualTopK(k=k, threshold=extraction_threshold),
+                         extraction_threshold=extraction_threshold, cosine_scores=True, **kwargs)
 
 
 @AXES["matching"].register("strict_ds")
@@ -381,7 +385,10 @@ class PartialDSDustbinMatching(CoarseToFineMatching):
 
 @AXES["matching"].register("random_in_patches")
 class RandomInPatchesMatching(CoarseToFineMatching):
-    """Chance at the fine level: each row of a candidate patch pair takes a random point of that patch."""
+    """Chance at the fine level: each row of a candidate patch pair takes a random point of that patch.
 
-    def __init__(self, coarse: CoarseMatching, seed: int = 0, **kwargs) -> None:
-        super().__init__(coarse, RandomAssignment(seed=seed), extraction_threshold=0.0, **kwargs)
+    Its weights are uniform in (0, 1], so ``extraction_threshold`` 0 keeps every row.
+    """
+
+    def __init__(self, coarse: CoarseMatching, seed: int = 0, extraction_threshold: float = 0.0, **kwargs) -> None:
+        super().__init__(coarse, RandomAssignment(seed=seed), extraction_threshold, **kwargs)
