@@ -5,7 +5,8 @@
     python benchmarks/train_matchers.py --tables-only
 
 Each (dataset, budget, preset, seed) is one `dmm-align train` run in its own folder under
-benchmarks/runs/. Its val and test metrics are appended to benchmarks/results/train_records.json (a run
+benchmarks/runs/; each learned run's checkpoint is then evaluated with a random fine stage (records
+``<preset>+fine_chance``: chance on that run's own coarse stage). Its val and test metrics are appended to benchmarks/results/train_records.json (a run
 already recorded is skipped, so the script can be resumed or extended over several sittings; ``--replace``
 retrains and replaces it), and the tables in benchmarks/README.md are regenerated from all records. The budget is an experiment config
 (conf/experiment/<budget>.yaml): steps, pair caps and RANSAC iterations, the same for every preset.
@@ -32,6 +33,8 @@ RECORDS = ROOT / "benchmarks" / "results" / "train_records.json"
 README = ROOT / "benchmarks" / "README.md"
 PRESETS = ["matr_baseline", "strict_ds", "partial_ds", "partial_ds_dustbin", "chance"]
 METRICS = ("IR", "FMR", "RR", "PIR")
+# suffix of the records of a learned run's checkpoint evaluated with a random fine stage
+FINE_CHANCE = "+fine_chance"
 
 
 def load_records() -> list[dict[str, Any]]:
@@ -83,6 +86,55 @@ def run_one(dataset: str, budget: str, preset: str, seed: int, threads: int, ext
     return records
 
 
+def fine_chance_one(dataset: str, budget: str, preset: str, seed: int, threads: int) -> list[dict[str, Any]]:
+    """Evaluates a trained run's checkpoint with a random fine stage (``fine_chance=true``) on val and test.
+
+    Its records carry the preset ``<preset>+fine_chance``: chance on that run's own coarse stage, with the
+    budget's extraction (the same cap, a random subset).
+    """
+    run_dir = _run_dir(dataset, budget, preset, seed)
+    checkpoint = run_dir / "checkpoints" / "last.ckpt"
+    if not checkpoint.is_file():
+        print(f"no checkpoint {checkpoint.relative_to(ROOT)}: {preset} seed {seed} has no fine chance", flush=True)
+        return []
+    env = {**os.environ, "OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads), "WANDB_MODE": "offline"}
+    steps = _checkpoint_step(checkpoint)
+    records = []
+    for split, name in (("val", "metrics_val.json"), ("test", "metrics.json")):
+        out_dir = run_dir / "fine_chance" / split
+        command = [
+            str(ROOT / ".venv" / "bin" / "dmm-align"), "eval", f"ckpt_path={checkpoint.relative_to(ROOT)}",
+            "fine_chance=true", f"split={split}", f"data={dataset}", f"model={preset}", f"seed={seed}",
+            f"experiment={budget}", "logger=csv", f"hydra.run.dir={out_dir.relative_to(ROOT)}",
+            "trainer.enable_progress_bar=false", "data.progress=false",
+        ]
+        out_dir.mkdir(parents=True, exist_ok=True)
+        started = time.perf_counter()
+        with (out_dir / "benchmark.log").open("w") as log:
+            result = subprocess.run(command, env=env, stdout=log, stderr=subprocess.STDOUT, cwd=ROOT)
+        if result.returncode != 0:
+            print(f"FAILED fine chance of {preset} seed {seed} on {split} (exit {result.returncode}); "
+                  f"see {out_dir / 'benchmark.log'}", flush=True)
+            return []
+        metrics = json.loads((out_dir / name).read_text())
+        records.append({
+            "dataset": dataset, "split": split, "preset": preset + FINE_CHANCE, "seed": seed, "budget": budget,
+            "steps": steps, "wall_s": round(time.perf_counter() - started, 1), "machine": machine_info(),
+            "git_commit": git_commit(), "run_dir": str(out_dir.relative_to(ROOT)), "command": " ".join(command[1:]),
+            **{m: metrics["overall"][m] for m in METRICS},
+            "num_pairs": metrics["num_pairs"], "per_scene": metrics["per_scene"],
+        })
+    print(f"done fine chance of {dataset}/{budget} {preset} seed {seed}: "
+          + ", ".join(f"test {m} {records[1][m]}" for m in METRICS), flush=True)
+    return records
+
+
+def _checkpoint_step(checkpoint: Path) -> int:
+    import torch
+
+    return int(torch.load(checkpoint, map_location="cpu", weights_only=False)["global_step"])
+
+
 def _percent(value: float | None) -> str:
     return "-" if value is None else f"{100 * value:.1f}"
 
@@ -93,6 +145,13 @@ def _cell(values: list[float | None]) -> str:
         return "-"
     mean = sum(known) / len(known)
     return f"{100 * mean:.1f} ({' / '.join(_percent(v) for v in values)})"
+
+
+def _verdict(runs: dict[int, dict[str, Any]], baselines: dict[int, dict[str, Any] | None], preset: str) -> str:
+    """'yes' when every seed's IR and FMR exceed 3x its baseline's, '-' when a baseline is missing."""
+    if preset == "chance" or any(baselines[s] is None for s in runs):
+        return "-"
+    return "yes" if all(runs[s][m] > 3 * baselines[s][m] for s in runs for m in ("IR", "FMR")) else "no"
 
 
 def _command_template(record: dict[str, Any]) -> str:
@@ -126,21 +185,29 @@ def tables(records: list[dict[str, Any]]) -> str:
             "",
         ]
         chance = {(r["split"], r["seed"]): r for r in rows_of if r["preset"] == "chance"}
+        fine_chance = {(r["preset"], r["split"], r["seed"]): r for r in rows_of if r["preset"].endswith(FINE_CHANCE)}
+        has_fine_chance = bool(fine_chance)
         for split in ("val", "test"):
-            headers = ["preset", *METRICS, "wall (s)", f"> 3x chance IR & FMR, every seed"]
+            headers = ["preset", *METRICS, "wall (s)", "> 3x chance IR & FMR, every seed"]
+            if has_fine_chance:
+                headers += ["fine chance IR / FMR", "> 3x fine chance, every seed"]
             table_rows = []
             for preset in [p for p in PRESETS if any(r["preset"] == p for r in rows_of)]:
                 runs = {r["seed"]: r for r in rows_of if r["preset"] == preset and r["split"] == split}
                 if not runs:
                     continue
                 values = {m: [runs[s][m] if s in runs else None for s in seeds] for m in METRICS}
-                verdict = "-"
-                if preset != "chance" and all((split, s) in chance for s in runs):
-                    verdict = "yes" if all(
-                        runs[s][m] > 3 * chance[(split, s)][m] for s in runs for m in ("IR", "FMR")
-                    ) else "no"
                 walls = [runs[s]["wall_s"] for s in runs]
-                table_rows.append([preset, *(_cell(values[m]) for m in METRICS), f"{sum(walls) / len(walls):.0f}", verdict])
+                row = [preset, *(_cell(values[m]) for m in METRICS), f"{sum(walls) / len(walls):.0f}",
+                       _verdict(runs, {s: chance.get((split, s)) for s in runs}, preset)]
+                if has_fine_chance:
+                    own = {s: fine_chance.get((preset + FINE_CHANCE, split, s)) for s in runs}
+                    row += [
+                        " / ".join(_cell([own[s][m] if own[s] else None for s in seeds]) for m in ("IR", "FMR"))
+                        if preset != "chance" else "-",
+                        _verdict(runs, own, preset),
+                    ]
+                table_rows.append(row)
             lines += [f"**{split}** ({runs[next(iter(runs))]['num_pairs']} pairs)", "", markdown_table(headers, table_rows), ""]
         sections.append("\n".join(lines))
     return "\n".join(sections)
@@ -165,6 +232,10 @@ def write_readme(records: list[dict[str, Any]]) -> None:
         "`chance` is the same pipeline (trained coarse stage) with a random point of the patch for every pixel;",
         "where a budget caps the correspondences per pair (`max_correspondences`), chance keeps a random subset",
         "of that size and the learned rows their most confident ones.",
+        "`fine chance` is chance on a learned run's own coarse stage: its checkpoint evaluated with a random",
+        "point of the patch per pixel (`dmm-align eval ckpt_path=... fine_chance=true`), the same extraction.",
+        "The fine stage's loss also trains the shared encoders, so a learned run's coarse stage differs from",
+        "the `chance` run's (trained with the coarse loss alone); fine chance isolates what the fine stage adds.",
         "The fine GT labels each pixel's nearest point (before commit fa59e34: mutual nearest neighbours only, as",
         "in the 300-step records). The `*_1000` and `*_hour` budgets also train the fine stage on patch pairs",
         "with overlap > 0.1 only and let a dustbin lower weights instead of vetoing rows.",
@@ -187,6 +258,12 @@ def write_readme(records: list[dict[str, Any]]) -> None:
     README.write_text("\n".join(text))
 
 
+def _store(new: list[dict[str, Any]]) -> None:
+    """Adds records to the results file, replacing those with the same key."""
+    keys = {_key(n) for n in new}
+    write_json(RECORDS, [r for r in load_records() if _key(r) not in keys] + new)
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--dataset", default="synthetic", help="data config option (synthetic, redkitchen, ...)")
@@ -199,6 +276,8 @@ def main() -> int:
     parser.add_argument("--replace", action="store_true",
                         help="retrain runs already recorded (their run folders are deleted first) and replace their "
                              "records, e.g. after a change to a preset")
+    parser.add_argument("--no-fine-chance", action="store_true",
+                        help="skip evaluating each trained checkpoint with a random fine stage")
     parser.add_argument("overrides", nargs="*", help="extra Hydra overrides for every run")
     args = parser.parse_args()
     import torch
@@ -216,9 +295,18 @@ def main() -> int:
         with ThreadPoolExecutor(max_workers=args.jobs) as pool:
             futures = [pool.submit(run_one, args.dataset, args.budget, p, s, args.threads, args.overrides) for p, s in todo]
             for future in futures:
-                new = future.result()
-                records = [r for r in load_records() if _key(r) not in {_key(n) for n in new}] + new
-                write_json(RECORDS, records)
+                _store(future.result())
+        records = load_records()
+        if not args.no_fine_chance:
+            learned = [p for p in args.presets if p != "chance"]
+            done = {_key(r) for r in records}
+            todo = [(p, s) for s in args.seeds for p in learned
+                    if (args.dataset, args.budget, p, s, "test") in done
+                    and (args.replace or (args.dataset, args.budget, p + FINE_CHANCE, s, "test") not in done)]
+            print(f"{len(todo)} fine-chance evaluation(s) to do", flush=True)
+            for preset, seed in todo:
+                _store(fine_chance_one(args.dataset, args.budget, preset, seed, args.threads))
+        records = load_records()
     write_readme(records)
     print(f"wrote {README.relative_to(ROOT)}")
     return 0

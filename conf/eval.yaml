@@ -18,6 +18,8 @@ seed: 0
 # a trained checkpoint: the model is rebuilt from the config stored inside it
 ckpt_path: null
 split: test
+# replace the fine stage by a random point of the patch per pixel: chance on this model's coarse stage
+fine_chance: false
 test_ransac_iterations: 50000
 
 hydra:

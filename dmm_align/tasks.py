@@ -21,6 +21,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from dmm_align.metrics.callback import RegistrationMetricsCallback
 from dmm_align.metrics.report import write_metrics_json
+from dmm_align.models.matching.matchers import use_random_fine_stage
 from dmm_align.models.module import CONFIG_KEY, RegistrationModule
 
 __all__ = ["train", "evaluate", "build_model", "load_model_from_checkpoint"]
@@ -154,12 +155,18 @@ def train(cfg: DictConfig) -> dict[str, Any]:
 
 
 def evaluate(cfg: DictConfig) -> dict[str, Any]:
-    """Tests a preset or a checkpoint on ``cfg.split`` and writes metrics.json into the run folder."""
+    """Tests a preset or a checkpoint on ``cfg.split``: metrics.json (test) or metrics_val.json (val) in the run folder.
+
+    ``fine_chance: true`` replaces the fine stage by a random point of the patch per pixel
+    (:func:`use_random_fine_stage`): chance on the model's own coarse stage.
+    """
     L.seed_everything(cfg.seed, workers=True)
     run_dir = _run_dir(cfg)
     _save_config(cfg, run_dir)
     datamodule = instantiate(cfg.data, _convert_="partial")
     model = load_model_from_checkpoint(cfg.ckpt_path) if cfg.get("ckpt_path") else build_model(cfg)
+    if cfg.get("fine_chance"):
+        use_random_fine_stage(model.matching, cfg.seed)
     _set_test_iterations(model, cfg.get("test_ransac_iterations"))
     callbacks = _callbacks(cfg, training=False)
     metrics = _metrics_callback(callbacks)
@@ -173,6 +180,7 @@ def evaluate(cfg: DictConfig) -> dict[str, Any]:
                 return metrics.summaries["test"]
             if split == "val":
                 trainer.validate(model, datamodule=datamodule, verbose=False)
+                write_metrics_json(run_dir / "metrics_val.json", metrics.summaries["val"], split="val")
                 return metrics.summaries["val"]
             raise ValueError(f"split must be 'test' or 'val', got {split!r}")
     finally:

@@ -80,3 +80,11 @@ def test_train_resume_and_eval_from_checkpoint(tmp_path: Path) -> None:
     metrics = json.loads((eval_dir / "metrics.json").read_text())
     # the model came from the checkpoint (a patch matcher: PIR is defined), not from the oracle preset
     assert metrics["num_pairs"] == 2 and metrics["overall"]["PIR"] is not None
+
+    # a random fine stage on the same checkpoint: the same coarse stage (PIR), and val writes metrics_val.json
+    chance_dir = tmp_path / "fine_chance"
+    run_task("eval", [f"ckpt_path={checkpoint}", "fine_chance=true", "split=val", "data.max_pairs.val=2"], chance_dir)
+    learned_val = json.loads((run_dir / "metrics_val.json").read_text())
+    chance_val = json.loads((chance_dir / "metrics_val.json").read_text())
+    assert chance_val["split"] == "val" and chance_val["num_pairs"] == 2
+    assert chance_val["overall"]["PIR"] == pytest.approx(learned_val["overall"]["PIR"])

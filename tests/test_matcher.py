@@ -13,7 +13,8 @@ from dmm_align.config import compose
 from dmm_align.geometry import apply_transform, backproject, pixel_grid, project
 from dmm_align.models.features import ImageFeatures
 from dmm_align.models.matching.coarse import CoarseMatching, overlap_circle_loss
-from dmm_align.models.matching.matchers import FineMatches, fine_diagnostics, strongest_per_sample
+from dmm_align.models.matching.formulations import RandomAssignment
+from dmm_align.models.matching.matchers import FineMatches, fine_diagnostics, strongest_per_sample, use_random_fine_stage
 from dmm_align.models.matching.losses import correspondence_circle_loss
 from dmm_align.models.matching.patches import (
     fine_pixel_geometry,
@@ -282,3 +283,29 @@ def test_train_min_overlap_filters_the_sampled_patch_pairs() -> None:
     none = model.matching(batch, *feats)
     assert every.fine.scores.shape[0] > 0 and none.fine.scores.shape[0] == 0
     assert all(torch.isfinite(value) for value in none.losses.values())
+
+
+def test_random_fine_stage_keeps_the_coarse_stage_and_picks_points_of_the_patch() -> None:
+    model, cfg = _model("cpu", "strict_ds")
+    model.eval()
+    model.matching.extraction_threshold = 0.0  # random weights lie in (0, 1]: every row is extracted
+    batch = plane_batch(cfg.scale.image_height, cfg.scale.image_width)
+    with torch.no_grad():
+        feats = model.image_backbone(batch.image), model.point_backbone(batch.points, batch.lengths)
+        learned = model.matching(batch, *feats)
+        use_random_fine_stage(model.matching, seed=0)
+        chance = model.matching(batch, *feats)
+    assert isinstance(model.matching.formulation, RandomAssignment)
+    assert torch.equal(learned.patch_pairs.pcd_node_index, chance.patch_pairs.pcd_node_index)
+    assert torch.equal(learned.patch_pairs.img_patch_index, chance.patch_pairs.img_patch_index)
+    # every pixel row keeps one point, and that point is a real point of its patch pair
+    fine = chance.fine
+    assert len(chance.correspondences) == int(fine.col_mask.any(dim=1).sum()) * fine.scores.shape[1]
+    chosen = fine.assignment.weights.argmax(dim=2)  # (P, m) column of each row
+    assert bool(fine.col_mask.gather(1, chosen).all())
+
+
+def test_random_fine_stage_needs_a_fine_stage() -> None:
+    model, _ = _model("cpu", "oracle")
+    with pytest.raises(TypeError, match="coarse-to-fine"):
+        use_random_fine_stage(model.matching, seed=0)

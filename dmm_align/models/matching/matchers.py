@@ -50,6 +50,7 @@ __all__ = [
     "strongest_per_sample",
     "CoarseToFineMatching",
     "MutualTopKMatching",
+    "use_random_fine_stage",
     "StrictDSMatching",
     "PartialDSMatching",
     "PartialDSDustbinMatching",
@@ -310,6 +311,20 @@ def strongest_per_sample(weights: Tensor, batch_index: Tensor, k: int) -> Tensor
     keep = torch.zeros_like(weights, dtype=torch.bool)
     keep[order[rank < k]] = True
     return keep
+
+
+def use_random_fine_stage(matching: Matching, seed: int) -> None:
+    """Swaps a coarse-to-fine matching's fine formulation for a random point of the patch per pixel.
+
+    The coarse stage, the extraction (threshold, per-sample cap) and everything downstream stay as they are,
+    so what remains is chance on that coarse stage: the baseline against which the fine stage is judged.
+
+    Raises:
+        TypeError: when ``matching`` has no fine stage.
+    """
+    if not isinstance(matching, CoarseToFineMatching):
+        raise TypeError(f"fine_chance needs a coarse-to-fine matching, got {type(matching).__name__}")
+    matching.formulation = RandomAssignment(seed=seed)
 
 
 @torch.no_grad()
