@@ -203,7 +203,7 @@ def tables(records: list[dict[str, Any]]) -> str:
                 if has_fine_chance:
                     own = {s: fine_chance.get((preset + FINE_CHANCE, split, s)) for s in runs}
                     row += [
-                        " / ".join(_cell([own[s][m] if own[s] else None for s in seeds]) for m in ("IR", "FMR"))
+                        " / ".join(_cell([own[s][m] if own.get(s) else None for s in seeds]) for m in ("IR", "FMR"))
                         if preset != "chance" else "-",
                         _verdict(runs, own, preset),
                     ]
