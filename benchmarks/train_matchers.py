@@ -49,6 +49,28 @@ def _run_dir(dataset: str, budget: str, preset: str, seed: int) -> Path:
     return ROOT / "benchmarks" / "runs" / dataset / budget / f"{preset}-s{seed}"
 
 
+def _run_logged(command: list[str], threads: int, log_path: Path) -> tuple[int, float]:
+    """Runs a dmm-align command with ``threads`` torch threads into ``log_path``; returns (exit code, wall s)."""
+    env = {**os.environ, "OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads), "WANDB_MODE": "offline"}
+    log_path.parent.mkdir(parents=True, exist_ok=True)
+    started = time.perf_counter()
+    with log_path.open("w") as log:
+        result = subprocess.run(command, env=env, stdout=log, stderr=subprocess.STDOUT, cwd=ROOT)
+    return result.returncode, time.perf_counter() - started
+
+
+def _record(dataset: str, split: str, preset: str, seed: int, budget: str, steps: int, wall: float, commit: str,
+            run_dir: Path, command: list[str], metrics: dict[str, Any]) -> dict[str, Any]:
+    """One record of ``train_records.json`` from a run's metrics document."""
+    return {
+        "dataset": dataset, "split": split, "preset": preset, "seed": seed, "budget": budget,
+        "steps": steps, "wall_s": round(wall, 1), "machine": machine_info(), "git_commit": commit,
+        "run_dir": str(run_dir.relative_to(ROOT)), "command": " ".join(command[1:]),
+        **{m: metrics["overall"][m] for m in METRICS},
+        "num_pairs": metrics["num_pairs"], "per_scene": metrics["per_scene"],
+    }
+
+
 def run_one(dataset: str, budget: str, preset: str, seed: int, threads: int, extra: list[str]) -> list[dict[str, Any]]:
     """Trains one preset (resuming an interrupted run in the same folder) and returns its records."""
     run_dir = _run_dir(dataset, budget, preset, seed)
@@ -57,48 +79,34 @@ def run_one(dataset: str, budget: str, preset: str, seed: int, threads: int, ext
         f"experiment={budget}", "logger=csv", f"hydra.run.dir={run_dir}", "trainer.enable_progress_bar=false",
         "data.progress=false", *extra,
     ]
-    env = {**os.environ, "OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads), "WANDB_MODE": "offline"}
-    run_dir.mkdir(parents=True, exist_ok=True)
     commit = git_commit()
-    started = time.perf_counter()
-    with (run_dir / "benchmark.log").open("w") as log:
-        result = subprocess.run(command, env=env, stdout=log, stderr=subprocess.STDOUT, cwd=ROOT)
-    wall = time.perf_counter() - started
-    if result.returncode != 0:
-        print(f"FAILED {preset} seed {seed} (exit {result.returncode}); see {run_dir / 'benchmark.log'}", flush=True)
+    returncode, wall = _run_logged(command, threads, run_dir / "benchmark.log")
+    if returncode != 0:
+        print(f"FAILED {preset} seed {seed} (exit {returncode}); see {run_dir / 'benchmark.log'}", flush=True)
         return []
     config = (run_dir / "config.yaml").read_text()
     steps = next((int(line.split(":")[1]) for line in config.splitlines() if line.strip().startswith("max_steps:")), -1)
-    records = []
-    for split, name in (("val", "metrics_val.json"), ("test", "metrics.json")):
-        metrics = json.loads((run_dir / name).read_text())
-        records.append(
-            {
-                "dataset": dataset, "split": split, "preset": preset, "seed": seed, "budget": budget,
-                "steps": steps, "wall_s": round(wall, 1), "machine": machine_info(), "git_commit": commit,
-                "run_dir": str(run_dir.relative_to(ROOT)), "command": " ".join(command[1:]),
-                **{m: metrics["overall"][m] for m in METRICS},
-                "num_pairs": metrics["num_pairs"], "per_scene": metrics["per_scene"],
-            }
-        )
+    records = [
+        _record(dataset, split, preset, seed, budget, steps, wall, commit, run_dir, command,
+                json.loads((run_dir / name).read_text()))
+        for split, name in (("val", "metrics_val.json"), ("test", "metrics.json"))
+    ]
     print(f"done {dataset}/{budget} {preset} seed {seed} in {wall:.0f} s: "
           + ", ".join(f"test {m} {records[1][m]}" for m in METRICS), flush=True)
     return records
 
 
-def fine_chance_one(dataset: str, budget: str, preset: str, seed: int, threads: int) -> list[dict[str, Any]]:
+def fine_chance_one(dataset: str, budget: str, preset: str, seed: int, steps: int, threads: int) -> list[dict[str, Any]]:
     """Evaluates a trained run's checkpoint with a random fine stage (``fine_chance=true``) on val and test.
 
     Its records carry the preset ``<preset>+fine_chance``: chance on that run's own coarse stage, with the
-    budget's extraction (the same cap, a random subset).
+    budget's extraction (the same cap, a random subset); ``steps`` are the trained run's.
     """
     run_dir = _run_dir(dataset, budget, preset, seed)
     checkpoint = run_dir / "checkpoints" / "last.ckpt"
     if not checkpoint.is_file():
         print(f"no checkpoint {checkpoint.relative_to(ROOT)}: {preset} seed {seed} has no fine chance", flush=True)
         return []
-    env = {**os.environ, "OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads), "WANDB_MODE": "offline"}
-    steps = _checkpoint_step(checkpoint)
     records = []
     for split, name in (("val", "metrics_val.json"), ("test", "metrics.json")):
         out_dir = run_dir / "fine_chance" / split
@@ -108,31 +116,17 @@ def fine_chance_one(dataset: str, budget: str, preset: str, seed: int, threads: 
             f"experiment={budget}", "logger=csv", f"hydra.run.dir={out_dir.relative_to(ROOT)}",
             "trainer.enable_progress_bar=false", "data.progress=false",
         ]
-        out_dir.mkdir(parents=True, exist_ok=True)
-        started = time.perf_counter()
-        with (out_dir / "benchmark.log").open("w") as log:
-            result = subprocess.run(command, env=env, stdout=log, stderr=subprocess.STDOUT, cwd=ROOT)
-        if result.returncode != 0:
-            print(f"FAILED fine chance of {preset} seed {seed} on {split} (exit {result.returncode}); "
+        commit = git_commit()
+        returncode, wall = _run_logged(command, threads, out_dir / "benchmark.log")
+        if returncode != 0:
+            print(f"FAILED fine chance of {preset} seed {seed} on {split} (exit {returncode}); "
                   f"see {out_dir / 'benchmark.log'}", flush=True)
             return []
-        metrics = json.loads((out_dir / name).read_text())
-        records.append({
-            "dataset": dataset, "split": split, "preset": preset + FINE_CHANCE, "seed": seed, "budget": budget,
-            "steps": steps, "wall_s": round(time.perf_counter() - started, 1), "machine": machine_info(),
-            "git_commit": git_commit(), "run_dir": str(out_dir.relative_to(ROOT)), "command": " ".join(command[1:]),
-            **{m: metrics["overall"][m] for m in METRICS},
-            "num_pairs": metrics["num_pairs"], "per_scene": metrics["per_scene"],
-        })
+        records.append(_record(dataset, split, preset + FINE_CHANCE, seed, budget, steps, wall, commit, out_dir,
+                               command, json.loads((out_dir / name).read_text())))
     print(f"done fine chance of {dataset}/{budget} {preset} seed {seed}: "
           + ", ".join(f"test {m} {records[1][m]}" for m in METRICS), flush=True)
     return records
-
-
-def _checkpoint_step(checkpoint: Path) -> int:
-    import torch
-
-    return int(torch.load(checkpoint, map_location="cpu", weights_only=False)["global_step"])
 
 
 def _percent(value: float | None) -> str:
@@ -302,13 +296,14 @@ def main() -> int:
         records = load_records()
         if not args.no_fine_chance:
             learned = [p for p in args.presets if p != "chance"]
-            done = {_key(r) for r in records}
-            todo = [(p, s) for s in args.seeds for p in learned
-                    if (args.dataset, args.budget, p, s, "test") in done
-                    and (args.replace or (args.dataset, args.budget, p + FINE_CHANCE, s, "test") not in done)]
+            by_key = {_key(r): r for r in records}
+            todo = [by_key[(args.dataset, args.budget, p, s, "test")] for s in args.seeds for p in learned
+                    if (args.dataset, args.budget, p, s, "test") in by_key
+                    and (args.replace or (args.dataset, args.budget, p + FINE_CHANCE, s, "test") not in by_key)]
             print(f"{len(todo)} fine-chance evaluation(s) to do", flush=True)
-            for preset, seed in todo:
-                _store(fine_chance_one(args.dataset, args.budget, preset, seed, args.threads))
+            for trained in todo:
+                _store(fine_chance_one(args.dataset, args.budget, trained["preset"], trained["seed"], trained["steps"],
+                                       args.threads))
         records = load_records()
     write_readme(records)
     print(f"wrote {README.relative_to(ROOT)}")
