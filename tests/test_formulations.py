@@ -358,6 +358,38 @@ def test_extract_matches_rules() -> None:
     assert row.tolist() == [0, 2] and col.tolist() == [0, 1]
 
 
+def test_extract_matches_mutual_keeps_each_columns_best_row() -> None:
+    weights = torch.tensor(
+        [
+            [0.50, 0.10, 0.05],  # best col 0, and col 0's best row
+            [0.40, 0.20, 0.05],  # best col 0 too, but col 0 prefers row 0
+            [0.05, 0.10, 0.30],  # best col 2, col 2's best row
+            [0.05, 0.60, 0.70],  # best col 2 (0.70 beats row 2's 0.30 there): col 2's best is this row
+        ]
+    )[None]
+    row_mask = torch.ones(1, 4, dtype=torch.bool)
+    col_mask = torch.tensor([[True, True, True]])
+    dustbin = torch.full((1, 4), 1e-3)
+    assignment = _assignment(weights, row_mask, col_mask, dustbin, False)
+    row, col, _, _ = extract_matches(assignment, 0.0)
+    assert row.tolist() == [0, 1, 2, 3] and col.tolist() == [0, 0, 2, 2]
+    row, col, _, weight = extract_matches(assignment, 0.0, mutual=True)
+    assert row.tolist() == [0, 3] and col.tolist() == [0, 2]
+    torch.testing.assert_close(weight, torch.tensor([0.50, 0.70]))
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_mutual_extraction_leaves_mutual_topk_unchanged(seed: int) -> None:
+    row_mask, col_mask = _masks(3, 6, 5, seed=seed)
+    cosine = torch.rand(3, 6, 5, generator=torch.Generator().manual_seed(seed)) * 2 - 1
+    out = MutualTopK(k=1, threshold=0.0)(cosine, row_mask, col_mask)
+    plain = extract_matches(out, 0.0)
+    mutual = extract_matches(out, 0.0, mutual=True)
+    assert len(plain[0]) > 0
+    for a, b in zip(plain, mutual):
+        torch.testing.assert_close(a, b)
+
+
 def test_extract_matches_on_formulation_output() -> None:
     scores = torch.full((2, 4, 3), -2.0)
     scores[0, [0, 1, 2], [2, 0, 1]] = 8.0

@@ -11,6 +11,8 @@ extraction_threshold: 0.75
 max_correspondences: null
 # with a dustbin, drop rows whose dustbin mass exceeds their best entry
 reject_dustbin_rows: true
+# keep a row's best entry only when the row is also its column's best row
+mutual_extraction: false
 num_candidates: 4
 # 2D3D-MATR's own fine loss: a circle loss over 256 GT correspondences sampled across the whole pair
 # (term fine_desc), beside the per-patch-pair circle loss of the formulation (term fine)

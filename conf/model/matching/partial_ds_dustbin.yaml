@@ -13,4 +13,6 @@ extraction_threshold: 0.1
 max_correspondences: null
 # with a dustbin, drop rows whose dustbin mass exceeds their best entry
 reject_dustbin_rows: true
+# keep a row's best entry only when the row is also its column's best row
+mutual_extraction: false
 num_candidates: 4

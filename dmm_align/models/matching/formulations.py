@@ -567,18 +567,22 @@ class RandomAssignment(FineFormulation):
 
 
 def extract_matches(
-    assignment: FineAssignment, threshold: float, reject_dustbin_rows: bool = True
+    assignment: FineAssignment, threshold: float, reject_dustbin_rows: bool = True, mutual: bool = False
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """The one extraction rule: each real row's best real column, kept when its weight is high enough.
 
     A row's best entry (largest inner ``log_assignment``) is kept when it is a real entry, its weight is
-    > 0 and >= ``threshold`` and, with a dustbin and ``reject_dustbin_rows``, it beats the row's dustbin mass.
+    > 0 and >= ``threshold``, with a dustbin and ``reject_dustbin_rows`` it beats the row's dustbin mass
+    and, with ``mutual``, the row is also its column's best row (SuperGlue's mutual check on the plan).
 
     Args:
         assignment: a formulation's output.
         threshold: minimal weight.
         reject_dustbin_rows: drop rows whose dustbin mass exceeds their best entry. Off, the dustbin still
             lowers the weights it takes mass from, so a ranking by weight keeps the rows it claims least.
+        mutual: keep only mutual best entries, at most one row per column. A transport plan whose rows
+            outnumber its columns spreads a point's mass over several pixels; the mutual check keeps the
+            pixel that point is surest of. Hard mutual formulations (mutual top-1) are unchanged by it.
 
     Returns:
         row: (K,) row index in its patch pair.
@@ -605,6 +609,10 @@ def extract_matches(
     keep = keep & (weight > 0) & (weight >= threshold)
     if assignment.has_dustbin and reject_dustbin_rows:
         keep = keep & (best_log > la[:, :num_rows, num_cols])
+    if mutual:
+        best_row = la[:, :num_rows, :num_cols].argmax(dim=1)  # (P, n)
+        rows = torch.arange(num_rows, device=best_col.device)
+        keep = keep & (best_row.gather(1, best_col) == rows)
     patch, row = keep.nonzero(as_tuple=True)
     return row, best_col[patch, row], patch, weight[patch, row]
 

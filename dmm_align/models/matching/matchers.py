@@ -114,6 +114,8 @@ class CoarseToFineMatching(Matching):
         extraction_threshold: a row's best entry becomes a correspondence when its weight reaches this.
         reject_dustbin_rows: with a dustbin, a row whose dustbin mass exceeds its best entry gives no
             correspondence (:func:`extract_matches`).
+        mutual_extraction: a row's best entry is kept only when the row is also its column's best row
+            (:func:`extract_matches`).
         max_correspondences: when set, each sample keeps only its this many highest-weight correspondences
             (ties keep the earlier patch pair), so the pose solver sees the formulation's most confident matches.
         cosine_scores: fine scores are cosine similarities (hard matching) instead of scaled dot products.
@@ -135,6 +137,7 @@ class CoarseToFineMatching(Matching):
         formulation: FineFormulation,
         extraction_threshold: float,
         reject_dustbin_rows: bool = True,
+        mutual_extraction: bool = False,
         max_correspondences: int | None = None,
         cosine_scores: bool = False,
         num_candidates: int = 4,
@@ -154,6 +157,7 @@ class CoarseToFineMatching(Matching):
         self.formulation = formulation
         self.extraction_threshold = extraction_threshold
         self.reject_dustbin_rows = reject_dustbin_rows
+        self.mutual_extraction = mutual_extraction
         self.max_correspondences = max_correspondences
         self.cosine_scores = cosine_scores
         self.num_candidates = num_candidates
@@ -275,7 +279,9 @@ class CoarseToFineMatching(Matching):
         )
 
     def _extract(self, fine: FineMatches, pcd_feats: PointFeatures) -> Correspondences:
-        row, col, pair, weight = extract_matches(fine.assignment, self.extraction_threshold, self.reject_dustbin_rows)
+        row, col, pair, weight = extract_matches(
+            fine.assignment, self.extraction_threshold, self.reject_dustbin_rows, self.mutual_extraction
+        )
         if self.max_correspondences is not None:
             keep = strongest_per_sample(weight.detach(), fine.pair_batch[pair], self.max_correspondences)
             row, col, pair, weight = row[keep], col[keep], pair[keep], weight[keep]
