@@ -182,6 +182,9 @@ def tables(records: list[dict[str, Any]]) -> str:
         fine_chance = {(r["preset"], r["split"], r["seed"]): r for r in rows_of if r["preset"].endswith(FINE_CHANCE)}
         has_fine_chance = bool(fine_chance)
         for split in ("val", "test"):
+            of_split = [r for r in rows_of if r["split"] == split]
+            if not of_split:
+                continue
             headers = ["preset", *METRICS, "wall (s)", "> 3x chance IR & FMR, every seed"]
             if has_fine_chance:
                 headers += ["fine chance IR / FMR", "> 3x fine chance, every seed"]
@@ -202,7 +205,7 @@ def tables(records: list[dict[str, Any]]) -> str:
                         _verdict(runs, own, preset),
                     ]
                 table_rows.append(row)
-            lines += [f"**{split}** ({runs[next(iter(runs))]['num_pairs']} pairs)", "", markdown_table(headers, table_rows), ""]
+            lines += [f"**{split}** ({of_split[0]['num_pairs']} pairs)", "", markdown_table(headers, table_rows), ""]
         sections.append("\n".join(lines))
     return "\n".join(sections)
 

@@ -1,0 +1,96 @@
+"""The training-records tables of benchmarks/train_matchers.py, on hand-built records."""
+
+from __future__ import annotations
+
+import importlib.util
+import sys
+from pathlib import Path
+from types import ModuleType
+from typing import Any
+
+import pytest
+
+from dmm_align.paths import REPO_ROOT
+
+
+@pytest.fixture(scope="module")
+def train_matchers() -> ModuleType:
+    path = REPO_ROOT / "benchmarks" / "train_matchers.py"
+    spec = importlib.util.spec_from_file_location("train_matchers_under_test", path)
+    module = importlib.util.module_from_spec(spec)
+    sys.path.insert(0, str(path.parent))
+    try:
+        spec.loader.exec_module(module)
+    finally:
+        sys.path.remove(str(path.parent))
+    return module
+
+
+def _record(preset: str, seed: int, split: str, ir: float, fmr: float) -> dict[str, Any]:
+    return {
+        "dataset": "redkitchen", "split": split, "preset": preset, "seed": seed, "budget": "bench_x",
+        "steps": 3000, "wall_s": 100.0 + seed, "machine": "test machine", "git_commit": "abc1234",
+        "run_dir": f"benchmarks/runs/redkitchen/bench_x/{preset}-s{seed}",
+        "command": f"train data=redkitchen model={preset} seed={seed} experiment=bench_x "
+                   f"hydra.run.dir=benchmarks/runs/redkitchen/bench_x/{preset}-s{seed}",
+        "IR": ir, "FMR": fmr, "RR": 0.0, "PIR": 0.5, "num_pairs": 32, "per_scene": {},
+    }
+
+
+def _records(split: str = "test") -> list[dict[str, Any]]:
+    """matr_baseline above 3x both chances on both seeds; strict_ds above on seed 0 only; chance."""
+    rows = [
+        ("matr_baseline", 0, 0.12, 0.60), ("matr_baseline", 1, 0.14, 0.50),
+        ("strict_ds", 0, 0.13, 0.40), ("strict_ds", 1, 0.05, 0.30),
+        ("chance", 0, 0.035, 0.03), ("chance", 1, 0.03, 0.0),
+        ("matr_baseline+fine_chance", 0, 0.03, 0.0), ("matr_baseline+fine_chance", 1, 0.04, 0.0),
+        ("strict_ds+fine_chance", 0, 0.02, 0.0), ("strict_ds+fine_chance", 1, 0.03, 0.0),
+    ]
+    return [_record(p, s, split, ir, fmr) for p, s, ir, fmr in rows]
+
+
+def _table_rows(text: str, split: str) -> dict[str, list[str]]:
+    """The cells of each preset row of a split's table."""
+    block = text.split(f"**{split}**", 1)[1].split("**", 1)[0]
+    rows = {}
+    for line in block.splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if len(cells) > 1 and cells[0] and not cells[0].startswith("---") and cells[0] != "preset":
+            rows[cells[0]] = cells[1:]
+    return rows
+
+
+def test_table_cells_and_verdicts(train_matchers: ModuleType) -> None:
+    text = train_matchers.tables(_records("val") + _records("test"))
+    assert "### redkitchen, budget `bench_x` (3000 steps)" in text
+    rows = _table_rows(text, "test")
+    assert set(rows) == {"matr_baseline", "strict_ds", "chance"}
+    ir, fmr, _, _, wall, verdict, fine_chance, fine_verdict = rows["matr_baseline"]
+    assert ir == "13.0 (12.0 / 14.0)" and fmr == "55.0 (60.0 / 50.0)" and wall == "100"
+    assert verdict == "yes" and fine_verdict == "yes"
+    assert fine_chance == "3.5 (3.0 / 4.0) / 0.0 (0.0 / 0.0)"
+    # seed 1 of strict_ds: 5 % IR is below 3x chance's 3 % and 3x its fine chance's 3 %
+    assert rows["strict_ds"][5] == "no" and rows["strict_ds"][7] == "no"
+    assert rows["chance"][5] == "-" and rows["chance"][6] == "-"
+
+
+def test_verdict_needs_every_seeds_baseline(train_matchers: ModuleType) -> None:
+    records = [r for r in _records() if not (r["preset"] == "chance" and r["seed"] == 1)]
+    records = [r for r in records if not (r["preset"] == "strict_ds" and r["seed"] == 1)]
+    rows = _table_rows(train_matchers.tables(records), "test")
+    assert rows["matr_baseline"][5] == "-"  # chance of seed 1 missing
+    assert rows["matr_baseline"][7] == "yes"
+    # a seed only some presets have shows as '-' in the others' cells
+    assert rows["strict_ds"][0] == "13.0 (13.0 / -)"
+    assert rows["strict_ds"][7] == "yes"
+
+
+def test_store_replaces_records_with_the_same_key(train_matchers: ModuleType, tmp_path: Path,
+                                                  monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(train_matchers, "RECORDS", tmp_path / "train_records.json")
+    train_matchers._store(_records())
+    newer = _record("strict_ds", 1, "test", 0.2, 0.5)
+    train_matchers._store([newer])
+    stored = train_matchers.load_records()
+    assert len(stored) == len(_records())
+    assert [r["IR"] for r in stored if r["preset"] == "strict_ds" and r["seed"] == 1] == [0.2]
