@@ -15,6 +15,3 @@ reject_dustbin_rows: true
 # keep a row's best entry only when the row is also its column's best row
 mutual_extraction: false
 num_candidates: 4
-# 2D3D-MATR's fine descriptor loss (term fine_desc, as in mutual_topk): a circle loss over 256 GT
-# correspondences sampled across the whole pair, beside the formulation's per-patch-pair NLL (term fine)
-descriptor_correspondences: 256
