@@ -13,7 +13,7 @@ from dmm_align.config import compose
 from dmm_align.geometry import apply_transform, backproject, pixel_grid, project
 from dmm_align.models.features import ImageFeatures
 from dmm_align.models.matching.coarse import CoarseMatching, overlap_circle_loss
-from dmm_align.models.matching.formulations import RandomAssignment
+from dmm_align.models.matching.formulations import RandomAssignment, extract_matches
 from dmm_align.models.matching.matchers import FineMatches, fine_diagnostics, strongest_per_sample, use_random_fine_stage
 from dmm_align.models.matching.losses import correspondence_circle_loss
 from dmm_align.models.matching.patches import (
@@ -271,6 +271,45 @@ def test_max_correspondences_caps_each_sample() -> None:
                                 model.point_backbone(batch.points, batch.lengths)).correspondences
     assert len(everything) > 50 and len(capped) == 50
     assert capped.weights.min() >= everything.weights.sort(descending=True).values[49] - 1e-6
+
+
+def _capped(model, batch, cap: int | None, rank_by_score: bool):
+    """The eval-mode correspondences of ``model`` on ``batch`` with a cap; chance's draws restart each call."""
+    model.matching.max_correspondences, model.matching.rank_by_score = cap, rank_by_score
+    if isinstance(model.matching.formulation, RandomAssignment):
+        model.matching.formulation._calls = 0
+    with torch.no_grad():
+        feats = model.image_backbone(batch.image), model.point_backbone(batch.points, batch.lengths)
+        return model.matching(batch, *feats)
+
+
+def test_rank_by_score_keeps_each_samples_highest_scores() -> None:
+    model, cfg = _model("cpu", "strict_ds")
+    model.eval()
+    model.matching.extraction_threshold = 0.0
+    batch = plane_batch(cfg.scale.image_height, cfg.scale.image_width)
+    everything = _capped(model, batch, None, False)
+    row, col, pair, weight = extract_matches(everything.fine.assignment, 0.0, model.matching.reject_dustbin_rows)
+    scores = everything.fine.scores[pair, row, col]
+    by_score = _capped(model, batch, 50, True).correspondences
+    by_weight = _capped(model, batch, 50, False).correspondences
+    assert len(weight) > 50 and len(by_score) == len(by_weight) == 50
+    torch.testing.assert_close(by_score.weights.sort().values, weight[scores.topk(50).indices].sort().values)
+    assert not torch.equal(by_score.weights.sort().values, by_weight.weights.sort().values)
+
+
+@pytest.mark.parametrize("preset", ["matr_baseline", "chance"])
+def test_rank_by_score_changes_nothing_for_mutual_topk_and_chance(preset: str) -> None:
+    model, cfg = _model("cpu", preset)
+    model.eval()
+    model.matching.extraction_threshold = 0.0
+    batch = plane_batch(cfg.scale.image_height, cfg.scale.image_width)
+    assert len(_capped(model, batch, None, False).correspondences) > 20
+    by_weight = _capped(model, batch, 20, False).correspondences
+    by_score = _capped(model, batch, 20, True).correspondences
+    assert len(by_weight) == 20
+    torch.testing.assert_close(by_score.pixels, by_weight.pixels)
+    torch.testing.assert_close(by_score.points, by_weight.points)
 
 
 def test_train_min_overlap_filters_the_sampled_patch_pairs() -> None:

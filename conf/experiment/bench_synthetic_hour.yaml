@@ -1,6 +1,9 @@
 # @package _global_
 # bench_synthetic_1000_top100 with three times the steps (3000; matr_baseline on redkitchen: 26 minutes on
-# 2 cores, training and evaluation) and validation every 1000 steps.
+# 2 cores, training and evaluation) and validation every 1000 steps. The per-pair cap ranks by fine score:
+# a transport plan normalises each patch pair on its own, so its weights do not rank entries of different
+# pairs (on the 3000-step redkitchen strict_ds checkpoint the 100 highest-weight correspondences had IR 6.8 %,
+# the 100 highest-score ones 22.0 %). Mutual top-k and chance rank the same either way.
 defaults:
   - bench_synthetic_1000_top100
   - _self_
@@ -8,3 +11,6 @@ defaults:
 trainer:
   max_steps: 3000
   val_check_interval: 1000
+model:
+  matching:
+    rank_by_score: true

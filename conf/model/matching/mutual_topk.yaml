@@ -9,6 +9,8 @@ k: 1
 extraction_threshold: 0.75
 # per sample, keep only this many highest-weight correspondences (null: all)
 max_correspondences: null
+# the cap ranks by fine score instead of weight (scores share one scale across patch pairs)
+rank_by_score: false
 # with a dustbin, drop rows whose dustbin mass exceeds their best entry
 reject_dustbin_rows: true
 # keep a row's best entry only when the row is also its column's best row

@@ -75,7 +75,8 @@ class FineAssignment:
         col_mask: (P, n) real columns.
         has_dustbin: whether the dustbin row/column are part of the transport problem (then a row's best
             entry must also beat its dustbin mass to be extracted).
-        scores: (P, m, n) the formulation's input scores, for losses defined on them (mutual top-k).
+        scores: (P, m, n) the formulation's input scores, for losses defined on them (mutual top-k) and for
+            ranking correspondences across patch pairs (chance: its random confidences).
     """
 
     log_assignment: Tensor
@@ -537,7 +538,8 @@ class RandomAssignment(FineFormulation):
     """Chance at the fine level: each real row takes one uniformly random real column, weight 1.
 
     Each chosen entry's weight is a second uniform draw in (0, 1], so a cap on the correspondences per sample
-    (``max_correspondences``) keeps a random subset. The draws come from a CPU generator seeded with
+    (``max_correspondences``) keeps a random subset; its ``scores`` are these weights too, so a cap that ranks
+    by score keeps a random subset as well: nothing learned ranks chance's matches. The draws come from a CPU generator seeded with
     ``seed + call index``, so a run is reproducible. Loss: 0 (nothing to learn).
     """
 
@@ -556,7 +558,8 @@ class RandomAssignment(FineFormulation):
             selected.scatter_(2, torch.where(entry, noise, -1.0).argmax(2, keepdim=True), True)
         selected &= entry
         confidence = 1 - torch.rand(scores.shape[:2], generator=generator, dtype=scores.dtype).to(scores.device)
-        return _assemble_hard(selected, selected * confidence[:, :, None], row_mask, col_mask, scores)
+        weights = selected * confidence[:, :, None]
+        return _assemble_hard(selected, weights, row_mask, col_mask, weights)
 
     def loss(self, assignment: FineAssignment, gt_col: Tensor, gt_row: Tensor) -> Tensor:
         return assignment.weights.new_zeros(())

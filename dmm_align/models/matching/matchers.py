@@ -116,8 +116,13 @@ class CoarseToFineMatching(Matching):
             correspondence (:func:`extract_matches`).
         mutual_extraction: a row's best entry is kept only when the row is also its column's best row
             (:func:`extract_matches`).
-        max_correspondences: when set, each sample keeps only its this many highest-weight correspondences
-            (ties keep the earlier patch pair), so the pose solver sees the formulation's most confident matches.
+        max_correspondences: when set, each sample keeps only its this many most confident correspondences
+            (ties keep the earlier patch pair), so the pose solver sees the formulation's surest matches.
+        rank_by_score: the cap ranks by each correspondence's fine score (``FineAssignment.scores``) instead of
+            its weight. A transport plan normalises each patch pair on its own, so its weights rank the entries
+            of one patch pair but not entries of different pairs; the scores share one scale across pairs.
+            Mutual top-k (weight = cosine = score) and chance (scores = its random confidences) rank the same
+            either way.
         cosine_scores: fine scores are cosine similarities (hard matching) instead of scaled dot products.
         num_candidates: k, each row's candidates exposed for refinement.
         distance_3d, distance_2d: ground-truth correspondence thresholds (metres, original pixels).
@@ -139,6 +144,7 @@ class CoarseToFineMatching(Matching):
         reject_dustbin_rows: bool = True,
         mutual_extraction: bool = False,
         max_correspondences: int | None = None,
+        rank_by_score: bool = False,
         cosine_scores: bool = False,
         num_candidates: int = 4,
         distance_3d: float = 0.0375,
@@ -159,6 +165,7 @@ class CoarseToFineMatching(Matching):
         self.reject_dustbin_rows = reject_dustbin_rows
         self.mutual_extraction = mutual_extraction
         self.max_correspondences = max_correspondences
+        self.rank_by_score = rank_by_score
         self.cosine_scores = cosine_scores
         self.num_candidates = num_candidates
         self.distance_3d = distance_3d
@@ -283,7 +290,12 @@ class CoarseToFineMatching(Matching):
             fine.assignment, self.extraction_threshold, self.reject_dustbin_rows, self.mutual_extraction
         )
         if self.max_correspondences is not None:
-            keep = strongest_per_sample(weight.detach(), fine.pair_batch[pair], self.max_correspondences)
+            confidence = weight.detach()
+            if self.rank_by_score:
+                if fine.assignment.scores is None:
+                    raise ValueError("rank_by_score needs the formulation's scores in FineAssignment.scores")
+                confidence = fine.assignment.scores.detach()[pair, row, col]
+            keep = strongest_per_sample(confidence, fine.pair_batch[pair], self.max_correspondences)
             row, col, pair, weight = row[keep], col[keep], pair[keep], weight[keep]
         return Correspondences(
             pixels=fine.pixels[pair, row],
@@ -368,6 +380,19 @@ class MutualTopKMatching(CoarseToFineMatching):
     def __init__(self, coarse: CoarseMatching, k: int = 1, extraction_threshold: float = 0.75, **kwargs) -> None:
         super().__init__(coarse, MutualTopK(k=k, threshold=extraction_threshold),
                          extraction_threshold=extraction_threshold, cosine_scores=True, **kwargs)
+
+    @property
+    def extraction_threshold(self) -> float:
+        """The minimal cosine of a mutual match, held by the formulation (chance keeps the value it replaces)."""
+        if isinstance(self.formulation, MutualTopK):
+            return self.formulation.threshold
+        return self._extraction_threshold
+
+    @extraction_threshold.setter
+    def extraction_threshold(self, value: float) -> None:
+        self._extraction_threshold = value
+        if isinstance(self.formulation, MutualTopK):
+            self.formulation.threshold = value
 
 
 @AXES["matching"].register("strict_ds")
