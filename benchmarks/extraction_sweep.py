@@ -3,8 +3,8 @@
     python benchmarks/extraction_sweep.py benchmarks/runs/redkitchen/bench_redkitchen_1000/partial_ds_dustbin-s0/checkpoints/last.ckpt
 
 The checkpoint's model runs once per test batch; its fine assignment is then read with each extraction
-setting (weight threshold x per-sample cap ``max_correspondences`` x mutual check ``--mutual off on``, the
-dustbin veto as stored in the checkpoint or off with ``--no-dustbin-veto``), and ``chance`` swaps the fine formulation for a random point
+setting (weight threshold x per-sample cap ``max_correspondences`` x mutual check ``--mutual off on`` x what
+the cap ranks by, ``--rank weight score``; the dustbin veto as stored in the checkpoint or off with ``--no-dustbin-veto``), and ``chance`` swaps the fine formulation for a random point
 of the patch per pixel, capped the same way. IR and FMR follow the protocol (5 cm, 10 %); no pose is solved.
 It appends one record to ``<out>/extraction_sweep.json`` and rewrites ``extraction_sweep.md`` from all of
 them. A benchmark, not a test: which settings to put into a training budget is for its records to show.
@@ -38,10 +38,10 @@ def _pair_ir(corr, batch, index: int, inlier_m: float) -> float:
 
 
 def sweep(
-    ckpt: Path, thresholds: list[float], caps: list[int | None], mutuals: list[bool], veto: bool | None,
-    max_pairs: int | None,
+    ckpt: Path, thresholds: list[float], caps: list[int | None], mutuals: list[bool], ranks: list[str],
+    veto: bool | None, max_pairs: int | None,
 ) -> list[dict[str, Any]]:
-    """One row per (source, threshold, cap, mutual): mean IR, FMR and correspondence count over the test pairs."""
+    """One row per (source, threshold, cap, mutual, rank): mean IR, FMR and correspondence count over the test pairs."""
     model = load_model_from_checkpoint(ckpt).eval()
     cfg = OmegaConf.create(model.run_config)
     if max_pairs is not None:
@@ -53,26 +53,27 @@ def sweep(
     if veto is not None:
         matching.reject_dustbin_rows = veto
     learned, chance = matching.formulation, RandomAssignment(seed=0)
-    settings = [("learned", t, c, u) for t in thresholds for c in caps for u in mutuals]
-    settings += [("chance", 0.0, c, u) for c in caps for u in mutuals]
+    settings = [("learned", t, c, u, r) for t in thresholds for c in caps for u in mutuals for r in ranks]
+    settings += [("chance", 0.0, c, u, r) for c in caps for u in mutuals for r in ranks]
     per_pair: dict[tuple, list[tuple[float, int]]] = {s: [] for s in settings}
     with torch.no_grad():
         for batch in datamodule.test_dataloader():
             img_feats = model.image_backbone(batch.image)
             pcd_feats = model.point_backbone(batch.points, batch.lengths)
-            for source, threshold, cap, mutual in settings:
+            for source, threshold, cap, mutual, rank in settings:
                 matching.formulation = learned if source == "learned" else chance
                 matching.extraction_threshold, matching.max_correspondences = threshold, cap
-                matching.mutual_extraction = mutual
+                matching.mutual_extraction, matching.rank_by_score = mutual, rank == "score"
                 corr = matching(batch, img_feats, pcd_feats).correspondences
                 for b in range(batch.batch_size):
                     sample = corr.of_sample(b)
-                    per_pair[(source, threshold, cap, mutual)].append((_pair_ir(sample, batch, b, protocol.inlier_m), len(sample)))
+                    per_pair[(source, threshold, cap, mutual, rank)].append((_pair_ir(sample, batch, b, protocol.inlier_m), len(sample)))
     rows = []
-    for (source, threshold, cap, mutual), values in per_pair.items():
+    for (source, threshold, cap, mutual, rank), values in per_pair.items():
         irs = [ir for ir, _ in values]
         rows.append({
-            "source": source, "threshold": threshold, "cap": cap, "mutual": mutual, "pairs": len(values),
+            "source": source, "threshold": threshold, "cap": cap, "mutual": mutual, "rank": rank,
+            "pairs": len(values),
             "IR": sum(irs) / len(irs), "FMR": sum(ir >= protocol.fmr_ratio for ir in irs) / len(irs),
             "correspondences": sum(n for _, n in values) / len(values),
         })
@@ -90,9 +91,9 @@ def write_markdown(records: list[dict[str, Any]], path: Path) -> None:
         text += ["", f"## {record['checkpoint']}", "", f"`{record['command']}`; {record['machine']}; commit "
                  f"{record['git_commit']}; dustbin veto {record['dustbin_veto']}; {record['wall_s']:.0f} s.", ""]
         rows = [[r["source"], f"{r['threshold']:g}", "all" if r["cap"] is None else str(r["cap"]),
-                 "yes" if r.get("mutual") else "no", f"{100 * r['IR']:.2f}", f"{100 * r['FMR']:.1f}", f"{r['correspondences']:.0f}", str(r["pairs"])]
+                 "yes" if r.get("mutual") else "no", r.get("rank", "weight"), f"{100 * r['IR']:.2f}", f"{100 * r['FMR']:.1f}", f"{r['correspondences']:.0f}", str(r["pairs"])]
                 for r in record["rows"]]
-        text.append(markdown_table(["source", "threshold", "cap", "mutual", "IR", "FMR", "corr. per pair", "pairs"], rows))
+        text.append(markdown_table(["source", "threshold", "cap", "mutual", "cap ranks by", "IR", "FMR", "corr. per pair", "pairs"], rows))
     path.write_text("\n".join(text) + "\n")
 
 
@@ -103,6 +104,8 @@ def main() -> int:
     parser.add_argument("--caps", nargs="+", default=["all", "200", "50"], help="per-sample caps; 'all' = none")
     parser.add_argument("--mutual", nargs="+", choices=["off", "on"], default=["off"],
                         help="mutual check settings: a row's best entry must also be its column's best")
+    parser.add_argument("--rank", nargs="+", choices=["weight", "score"], default=["weight"],
+                        help="what the per-pair cap ranks by: the assignment weight or the fine score")
     parser.add_argument("--no-dustbin-veto", action="store_true", help="extraction keeps rows a dustbin claims")
     parser.add_argument("--max-pairs", type=int, default=None, help="test pairs (default: the checkpoint's)")
     parser.add_argument("--threads", type=int, default=2)
@@ -117,7 +120,8 @@ def main() -> int:
     torch.set_num_threads(args.threads)
     started = time.perf_counter()
     mutuals = [m == "on" for m in dict.fromkeys(args.mutual)]
-    rows = sweep(args.checkpoint, args.thresholds, caps, mutuals, False if args.no_dustbin_veto else None, args.max_pairs)
+    ranks = list(dict.fromkeys(args.rank))
+    rows = sweep(args.checkpoint, args.thresholds, caps, mutuals, ranks, False if args.no_dustbin_veto else None, args.max_pairs)
     try:
         checkpoint = str(args.checkpoint.resolve().relative_to(ROOT))
     except ValueError:
@@ -132,7 +136,7 @@ def main() -> int:
     records = append_record(json_path, record)
     write_markdown(records, args.out / "extraction_sweep.md")
     for r in rows:
-        print(f"{r['source']:7s} threshold {r['threshold']:g} cap {r['cap']} mutual {r['mutual']}: IR {100 * r['IR']:.2f} % "
+        print(f"{r['source']:7s} threshold {r['threshold']:g} cap {r['cap']} mutual {r['mutual']} rank {r['rank']}: IR {100 * r['IR']:.2f} % "
               f"FMR {100 * r['FMR']:.1f} % ({r['correspondences']:.0f} per pair)")
     print(f"wrote {json_path} and extraction_sweep.md")
     return 0
