@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import pytest
 import torch
 from torch.func import functional_call
@@ -106,6 +108,33 @@ def test_partial_ds_low_scores_leave_rows_unmatched() -> None:
     out = PartialDS(iterations=10)(torch.full((1, 4, 3), -6.0), row_mask, col_mask)
     assert out.weights.sum(2).max() < 0.01
     assert out.row_dustbin.exp().min() > 0.99
+
+
+def test_partial_ds_rows_start_inside_their_constraint() -> None:
+    """Equal scores give every row mass exp(init_offset) whatever the patch size: no row starts saturated."""
+    for num_points in (8, 64):
+        row_mask = torch.ones(1, 4, dtype=torch.bool)
+        col_mask = torch.ones(1, num_points, dtype=torch.bool)
+        out = PartialDS(iterations=10, init_offset=-1.0)(torch.zeros(1, 4, num_points), row_mask, col_mask)
+        row_sum, _ = _inner_sums(out)
+        torch.testing.assert_close(row_sum, torch.full_like(row_sum, math.exp(-1.0)), atol=1e-5, rtol=0)
+
+
+def test_partial_ds_unmatched_rows_pull_their_scores_down_at_init() -> None:
+    """The unmatched-mass term of a GT-unmatched row has a gradient at initialization (no dead zone)."""
+    num_points = 64
+    row_mask = torch.ones(1, 2, dtype=torch.bool)
+    col_mask = torch.ones(1, num_points, dtype=torch.bool)
+    formulation = PartialDS(iterations=20)
+    scores = torch.zeros(1, 2, num_points, requires_grad=True)
+    out = formulation(scores, row_mask, col_mask)
+    gt_col = torch.tensor([[3, num_points]])  # row 0 matched to point 3, row 1 unmatched
+    gt_row = torch.full((1, num_points), 2)
+    gt_row[0, 3] = 0
+    formulation.loss(out, gt_col, gt_row).backward()
+    assert (scores.grad[0, 1] > 0).all()  # descending lowers every score of the unmatched row
+    assert scores.grad[0, 0, 3] < 0  # and raises the GT entry of the matched row
+    assert formulation.offset.grad is not None and formulation.offset.grad != 0
 
 
 def test_dustbin_marginals() -> None:

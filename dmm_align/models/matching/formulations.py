@@ -464,22 +464,41 @@ class StrictDS(_SinkhornFormulation):
 class PartialDS(_SinkhornFormulation):
     """Partial doubly stochastic: row and column sums <= 1, no dustbin (:func:`log_partial_sinkhorn`).
 
+    The kernel is ``scores / temperature + offset - log n'`` with a learnable scalar ``offset``: the
+    ``- log n'`` makes a row of equal scores carry mass ``exp(offset)`` whatever the patch's point count n',
+    and ``offset`` (initialized below 0) starts every row inside its constraint. Without it a row of n'
+    points starts with mass about n' x exp(0) >> 1: every row constraint is active, so each row's sum is held
+    at 1 whatever its scores, the unmatched-mass term of a GT-unmatched row sits at its floor (or, just off
+    it, pulls with gradient 1 / (1 - row sum)), and the fine stage does not learn to rank
+    (``benchmarks/results/loss_balance.md``, ``benchmarks/README.md``). The offset plays the part the
+    dustbin score alpha plays in :class:`PartialDSDustbin`.
+
     Loss: mean NLL over the GT matched entries and, for each GT-unmatched real row, the NLL of its unmatched
     mass log(1 - row sum) (floored at ``UNMATCHED_EPS``, so each such term is at most -log(eps)).
 
-    Known limit of this formulation: while a row's unscaled mass exceeds 1 its constraint is active and its
-    sum is held at 1 whatever its scores, so its unmatched-mass term has no gradient toward lowering the
-    whole row: it leaves that regime only through column competition, and in training some GT-unmatched
-    rows stay (partly) matched. The dustbin formulation has no such dead zone.
+    Args:
+        iterations: number of (row, column) projection pairs.
+        temperature: fixed divisor of the scores (the offset is not divided).
+        init_offset: initial ``offset``; -1 starts a row of equal scores at mass exp(-1) = 0.37.
     """
 
+    def __init__(self, iterations: int = 100, temperature: float = 1.0, init_offset: float = -1.0) -> None:
+        super().__init__(iterations, temperature)
+        self.offset = nn.Parameter(torch.tensor(float(init_offset)))
+
     def forward(self, scores: Tensor, row_mask: Tensor, col_mask: Tensor) -> FineAssignment:
-        log_kernel = _masked_kernel(scores, row_mask, col_mask, self.temperature)
+        _, num_cols = _real_counts(row_mask, col_mask, scores.dtype)
+        shift = self.offset.to(scores.dtype) - torch.log(num_cols.clamp_min(1))  # (P,)
+        entry = row_mask[:, :, None] & col_mask[:, None, :]
+        log_kernel = torch.where(entry, scores / self.temperature + shift[:, None, None], large_negative(scores.dtype))
         log_plan = log_partial_sinkhorn(log_kernel, self.iterations)
         return _assemble_without_dustbin(log_plan, row_mask, col_mask, scores)
 
     def loss(self, assignment: FineAssignment, gt_col: Tensor, gt_row: Tensor) -> Tensor:
         return assignment_nll(assignment, gt_col, gt_row, unmatched_rows=True, unmatched_cols=False)
+
+    def extra_repr(self) -> str:
+        return f"{super().extra_repr()}, offset={self.offset.detach().item():.3g}"
 
 
 class PartialDSDustbin(_SinkhornFormulation):
