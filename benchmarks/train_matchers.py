@@ -264,8 +264,12 @@ def write_readme(records: list[dict[str, Any]]) -> None:
 
 
 def _store(new: list[dict[str, Any]]) -> None:
-    """Adds records to the results file, replacing those with the same key."""
+    """Adds records to the results file, replacing those with the same key.
+
+    A new training record also drops its run's fine-chance record: that evaluated the replaced checkpoint.
+    """
     keys = {_key(n) for n in new}
+    keys |= {(*_key(n)[:2], n["preset"] + FINE_CHANCE, *_key(n)[3:]) for n in new if not n["preset"].endswith(FINE_CHANCE)}
     write_json(RECORDS, [r for r in load_records() if _key(r) not in keys] + new)
 
 

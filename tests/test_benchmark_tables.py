@@ -89,8 +89,20 @@ def test_store_replaces_records_with_the_same_key(train_matchers: ModuleType, tm
                                                   monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr(train_matchers, "RECORDS", tmp_path / "train_records.json")
     train_matchers._store(_records())
-    newer = _record("strict_ds", 1, "test", 0.2, 0.5)
+    newer = _record("strict_ds+fine_chance", 1, "test", 0.05, 0.0)
     train_matchers._store([newer])
     stored = train_matchers.load_records()
     assert len(stored) == len(_records())
-    assert [r["IR"] for r in stored if r["preset"] == "strict_ds" and r["seed"] == 1] == [0.2]
+    assert [r["IR"] for r in stored if r["preset"] == "strict_ds+fine_chance" and r["seed"] == 1] == [0.05]
+
+
+def test_a_retrained_run_drops_its_stale_fine_chance_record(
+    train_matchers: ModuleType, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setattr(train_matchers, "RECORDS", tmp_path / "train_records.json")
+    old_fine_chance = [_record("strict_ds+fine_chance", 0, "test", 0.03, 0.0)]
+    other = [_record("strict_ds+fine_chance", 1, "test", 0.03, 0.0)]
+    train_matchers._store([_record("strict_ds", 0, "test", 0.1, 0.5)] + old_fine_chance + other)
+    train_matchers._store([_record("strict_ds", 0, "test", 0.2, 0.6)])
+    kept = {(r["preset"], r["seed"]): r["IR"] for r in train_matchers.load_records()}
+    assert kept == {("strict_ds", 0): 0.2, ("strict_ds+fine_chance", 1): 0.03}
