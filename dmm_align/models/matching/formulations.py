@@ -474,7 +474,9 @@ class PartialDS(_SinkhornFormulation):
     dustbin score alpha plays in :class:`PartialDSDustbin`.
 
     Loss: mean NLL over the GT matched entries and, for each GT-unmatched real row, the NLL of its unmatched
-    mass log(1 - row sum) (floored at ``UNMATCHED_EPS``, so each such term is at most -log(eps)).
+    mass log(1 - row sum) (floored at ``UNMATCHED_EPS``, so each such term is at most -log(eps)). While a
+    row and its GT column are below mass 1, the NLL of the GT entry raises that entry alone: a row's points
+    compete only once it saturates, so this formulation learns to rank more slowly than the dustbin one.
 
     Args:
         iterations: number of (row, column) projection pairs.
