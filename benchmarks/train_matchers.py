@@ -45,6 +45,11 @@ def _key(record: dict[str, Any]) -> tuple:
     return (record["dataset"], record["budget"], record["preset"], record["seed"], record["split"])
 
 
+def _fine_chance_key(record: dict[str, Any]) -> tuple:
+    """The key of the fine-chance record of a training record's run."""
+    return (record["dataset"], record["budget"], record["preset"] + FINE_CHANCE, record["seed"], record["split"])
+
+
 def _run_dir(dataset: str, budget: str, preset: str, seed: int) -> Path:
     return ROOT / "benchmarks" / "runs" / dataset / budget / f"{preset}-s{seed}"
 
@@ -269,7 +274,7 @@ def _store(new: list[dict[str, Any]]) -> None:
     A new training record also drops its run's fine-chance record: that evaluated the replaced checkpoint.
     """
     keys = {_key(n) for n in new}
-    keys |= {(*_key(n)[:2], n["preset"] + FINE_CHANCE, *_key(n)[3:]) for n in new if not n["preset"].endswith(FINE_CHANCE)}
+    keys |= {_fine_chance_key(n) for n in new if not n["preset"].endswith(FINE_CHANCE)}
     write_json(RECORDS, [r for r in load_records() if _key(r) not in keys] + new)
 
 
@@ -310,8 +315,8 @@ def main() -> int:
             learned = [p for p in args.presets if p != "chance"]
             by_key = {_key(r): r for r in records}
             todo = [by_key[(args.dataset, args.budget, p, s, "test")] for s in args.seeds for p in learned
-                    if (args.dataset, args.budget, p, s, "test") in by_key
-                    and (args.replace or (args.dataset, args.budget, p + FINE_CHANCE, s, "test") not in by_key)]
+                    if (args.dataset, args.budget, p, s, "test") in by_key]
+            todo = [trained for trained in todo if args.replace or _fine_chance_key(trained) not in by_key]
             print(f"{len(todo)} fine-chance evaluation(s) to do", flush=True)
             for trained in todo:
                 _store(fine_chance_one(args.dataset, args.budget, trained["preset"], trained["seed"], trained["steps"],

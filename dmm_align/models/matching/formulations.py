@@ -217,10 +217,14 @@ def _real_counts(row_mask: Tensor, col_mask: Tensor, dtype: torch.dtype) -> tupl
     return row_mask.sum(1).to(dtype), col_mask.sum(1).to(dtype)
 
 
-def _masked_kernel(scores: Tensor, row_mask: Tensor, col_mask: Tensor, temperature: float) -> Tensor:
-    """(P, m, n) scores / temperature on real entries, :func:`large_negative` on padding."""
+def _masked_kernel(
+    scores: Tensor, row_mask: Tensor, col_mask: Tensor, temperature: float, shift: Tensor | None = None
+) -> Tensor:
+    """(P, m, n) scores / temperature (+ the (P,) ``shift`` of each pair) on real entries, padding at
+    :func:`large_negative`."""
     entry = row_mask[:, :, None] & col_mask[:, None, :]
-    return torch.where(entry, scores / temperature, large_negative(scores.dtype))
+    kernel = scores / temperature if shift is None else scores / temperature + shift[:, None, None]
+    return torch.where(entry, kernel, large_negative(scores.dtype))
 
 
 def _with_dustbin(inner: Tensor, dust_col: Tensor, dust_row: Tensor, corner: Tensor) -> Tensor:
@@ -491,8 +495,7 @@ class PartialDS(_SinkhornFormulation):
     def forward(self, scores: Tensor, row_mask: Tensor, col_mask: Tensor) -> FineAssignment:
         _, num_cols = _real_counts(row_mask, col_mask, scores.dtype)
         shift = self.offset.to(scores.dtype) - torch.log(num_cols.clamp_min(1))  # (P,)
-        entry = row_mask[:, :, None] & col_mask[:, None, :]
-        log_kernel = torch.where(entry, scores / self.temperature + shift[:, None, None], large_negative(scores.dtype))
+        log_kernel = _masked_kernel(scores, row_mask, col_mask, self.temperature, shift)
         log_plan = log_partial_sinkhorn(log_kernel, self.iterations)
         return _assemble_without_dustbin(log_plan, row_mask, col_mask, scores)
 
