@@ -250,7 +250,7 @@ def write_readme(records: list[dict[str, Any]]) -> None:
         "the Sinkhorn presets (mutual top-k and chance rank the same either way: `tests/test_matcher.py`); since",
         "commit b4e89e2 `partial_ds` weights its fine loss 0.05 (earlier records: 1); since commit 6bc82c0 its",
         "kernel has a learnable offset minus log(patch points), which starts every row below mass 1, and its",
-        "fine loss weight is 1 again.",
+        "fine loss weight is 1 again; since commit 1f460ed it weights its fine loss 0.25.",
         "",
         tables(records) if records else "(no records yet)",
         "",
