@@ -46,20 +46,25 @@ def machine_info() -> str:
     return f"{_cpu_model()}, {os.cpu_count()} cores, torch {torch.__version__}, {threads} torch threads"
 
 
-def git_commit() -> str:
+RECORDS_DIRS = ("benchmarks/results", "benchmarks/README.md")
+
+
+def git_commit(root: Path = ROOT) -> str:
     """``git rev-parse --short HEAD`` of the repository, plus ``-dirty`` when tracked files have changes.
 
-    Untracked files (results just written, say) do not count. Returns ``unknown`` outside a git checkout.
+    Untracked files and the benchmark records (``RECORDS_DIRS``: results the scripts write while a sweep
+    runs, between its runs) do not count. Returns ``unknown`` outside a git checkout.
     """
 
     def git(*args: str) -> str:
         return subprocess.run(
-            ["git", *args], cwd=ROOT, capture_output=True, text=True, check=True, timeout=30
+            ["git", *args], cwd=root, capture_output=True, text=True, check=True, timeout=30
         ).stdout.strip()
 
     try:
         commit = git("rev-parse", "--short", "HEAD")
-        dirty = bool(git("status", "--porcelain", "--untracked-files=no"))
+        excluded = [f":(exclude){path}" for path in RECORDS_DIRS]
+        dirty = bool(git("status", "--porcelain", "--untracked-files=no", "--", ".", *excluded))
     except (OSError, subprocess.SubprocessError):
         return "unknown"
     return f"{commit}-dirty" if dirty else commit

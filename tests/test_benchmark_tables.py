@@ -106,3 +106,24 @@ def test_a_retrained_run_drops_its_stale_fine_chance_record(
     train_matchers._store([_record("strict_ds", 0, "test", 0.2, 0.6)])
     kept = {(r["preset"], r["seed"]): r["IR"] for r in train_matchers.load_records()}
     assert kept == {("strict_ds", 0): 0.2, ("strict_ds+fine_chance", 1): 0.03}
+
+
+def test_a_commit_is_dirty_for_changed_code_but_not_for_changed_records(train_matchers, tmp_path: Path) -> None:
+    import subprocess
+
+    def git(*args: str) -> None:
+        subprocess.run(["git", "-c", "user.name=t", "-c", "user.email=t@t", *args], cwd=tmp_path, check=True,
+                       capture_output=True)
+
+    (tmp_path / "benchmarks" / "results").mkdir(parents=True)
+    records, code = tmp_path / "benchmarks" / "results" / "train_records.json", tmp_path / "train.py"
+    records.write_text("[]")
+    code.write_text("x = 1\n")
+    git("init", "-q")
+    git("add", ".")
+    git("commit", "-q", "-m", "init")
+    clean = train_matchers.git_commit(tmp_path)
+    records.write_text("[{}]")
+    assert train_matchers.git_commit(tmp_path) == clean
+    code.write_text("x = 2\n")
+    assert train_matchers.git_commit(tmp_path) == clean + "-dirty"
