@@ -257,7 +257,7 @@ def write_readme(records: list[dict[str, Any]]) -> None:
     ]
     sections = (
         ("Inference latency, memory and scaling", "latency.md"),
-        ("Loss balance at initialization", "loss_balance.md"),
+        ("Loss balance", "loss_balance.md"),
         ("Fine-stage learnability", "fine_learnability.md"),
         ("Extraction sweep", "extraction_sweep.md"),
     )

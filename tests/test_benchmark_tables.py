@@ -127,3 +127,27 @@ def test_a_commit_is_dirty_for_changed_code_but_not_for_changed_records(train_ma
     assert train_matchers.git_commit(tmp_path) == clean
     code.write_text("x = 2\n")
     assert train_matchers.git_commit(tmp_path) == clean + "-dirty"
+
+
+def test_loss_balance_names_initialization_and_trained_records_apart(tmp_path: Path) -> None:
+    path = REPO_ROOT / "benchmarks" / "loss_balance.py"
+    spec = importlib.util.spec_from_file_location("loss_balance_under_test", path)
+    module = importlib.util.module_from_spec(spec)
+    sys.path.insert(0, str(path.parent))
+    try:
+        spec.loader.exec_module(module)
+    finally:
+        sys.path.remove(str(path.parent))
+    common = {"dataset": "redkitchen", "budget": "b", "batches": 3, "machine": "m", "git_commit": "abc1234"}
+    records = [
+        {**common, "norms": {"strict_ds": {"coarse": 2.0, "fine": 0.3}}},
+        {**common, "norms": {"strict_ds": {"coarse": 0.4, "fine": 1.9}}, "trained_seed": 1},
+    ]
+    module.write_markdown(records, tmp_path / "loss_balance.md")
+    text = (tmp_path / "loss_balance.md").read_text()
+    assert "## redkitchen, budget `b`, at initialization" in text
+    assert "## redkitchen, budget `b`, trained, seed 1" in text
+    assert "--batches 3 --trained-seed 1`" in text
+    assert "| strict_ds | 0.4 | 1.9 |" in text
+    with pytest.raises(SystemExit, match="no checkpoint .*partial_ds-s7"):
+        module.trained_checkpoint("redkitchen", "no_such_budget", "partial_ds", 7)
