@@ -1,4 +1,4 @@
-"""The training-records tables of benchmarks/train_matchers.py, on hand-built records."""
+"""The benchmark scripts' tables and records (train_matchers.py, loss_balance.py), on hand-built records."""
 
 from __future__ import annotations
 
@@ -13,10 +13,10 @@ import pytest
 from dmm_align.paths import REPO_ROOT
 
 
-@pytest.fixture(scope="module")
-def train_matchers() -> ModuleType:
-    path = REPO_ROOT / "benchmarks" / "train_matchers.py"
-    spec = importlib.util.spec_from_file_location("train_matchers_under_test", path)
+def _benchmark_script(name: str) -> ModuleType:
+    """Imports ``benchmarks/<name>.py`` as the scripts run it: their folder on ``sys.path``."""
+    path = REPO_ROOT / "benchmarks" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(f"{name}_under_test", path)
     module = importlib.util.module_from_spec(spec)
     sys.path.insert(0, str(path.parent))
     try:
@@ -24,6 +24,11 @@ def train_matchers() -> ModuleType:
     finally:
         sys.path.remove(str(path.parent))
     return module
+
+
+@pytest.fixture(scope="module")
+def train_matchers() -> ModuleType:
+    return _benchmark_script("train_matchers")
 
 
 def _record(preset: str, seed: int, split: str, ir: float, fmr: float) -> dict[str, Any]:
@@ -130,14 +135,7 @@ def test_a_commit_is_dirty_for_changed_code_but_not_for_changed_records(train_ma
 
 
 def test_loss_balance_names_initialization_and_trained_records_apart(tmp_path: Path) -> None:
-    path = REPO_ROOT / "benchmarks" / "loss_balance.py"
-    spec = importlib.util.spec_from_file_location("loss_balance_under_test", path)
-    module = importlib.util.module_from_spec(spec)
-    sys.path.insert(0, str(path.parent))
-    try:
-        spec.loader.exec_module(module)
-    finally:
-        sys.path.remove(str(path.parent))
+    module = _benchmark_script("loss_balance")
     common = {"dataset": "redkitchen", "budget": "b", "batches": 3, "machine": "m", "git_commit": "abc1234"}
     records = [
         {**common, "norms": {"strict_ds": {"coarse": 2.0, "fine": 0.3}}},
