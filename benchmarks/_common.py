@@ -16,7 +16,10 @@ import tempfile
 from pathlib import Path
 from typing import Any, Callable
 
-__all__ = ["machine_info", "git_commit", "write_json", "append_record", "markdown_table", "model_for_training"]
+__all__ = [
+    "machine_info", "git_commit", "write_json", "append_record", "markdown_table", "model_for_training",
+    "training_run_dir",
+]
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -46,13 +49,19 @@ def machine_info() -> str:
     return f"{_cpu_model()}, {os.cpu_count()} cores, torch {torch.__version__}, {threads} torch threads"
 
 
-RECORDS_DIRS = ("benchmarks/results", "benchmarks/README.md")
+RECORD_PATHS = ("benchmarks/results", "benchmarks/README.md")
+
+
+def training_run_dir(dataset: str, budget: str, preset: str, seed: int) -> Path:
+    """The folder of one ``benchmarks/train_matchers.py`` run and its checkpoints:
+    ``benchmarks/runs/<dataset>/<budget>/<preset>-s<seed>``."""
+    return ROOT / "benchmarks" / "runs" / dataset / budget / f"{preset}-s{seed}"
 
 
 def git_commit(root: Path = ROOT) -> str:
     """``git rev-parse --short HEAD`` of the repository, plus ``-dirty`` when tracked files have changes.
 
-    Untracked files and the benchmark records (``RECORDS_DIRS``: results the scripts write while a sweep
+    Untracked files and the benchmark records (``RECORD_PATHS``: results the scripts write while a sweep
     runs, between its runs) do not count. Returns ``unknown`` outside a git checkout.
     """
 
@@ -63,7 +72,7 @@ def git_commit(root: Path = ROOT) -> str:
 
     try:
         commit = git("rev-parse", "--short", "HEAD")
-        excluded = [f":(exclude){path}" for path in RECORDS_DIRS]
+        excluded = [f":(exclude){path}" for path in RECORD_PATHS]
         dirty = bool(git("status", "--porcelain", "--untracked-files=no", "--", ".", *excluded))
     except (OSError, subprocess.SubprocessError):
         return "unknown"

@@ -10,8 +10,8 @@ parameters that every term shares. Adam normalizes the summed gradient per param
 gradient is an order of magnitude below another's barely steers the shared encoders, whatever the loss
 values. With ``--trained-seed S`` each preset is instead the last checkpoint of its
 ``benchmarks/train_matchers.py`` run (``benchmarks/runs/<dataset>/<budget>/<preset>-s<S>``), in training
-mode on the same batches. Writes ``<out>/loss_balance.json`` (one record per dataset, budget and trained
-seed, replaced on rerun) and ``<out>/loss_balance.md``.
+mode on the first ``--batches`` training batches. Writes ``<out>/loss_balance.json`` (one record per
+dataset, budget and trained seed, replaced on rerun) and ``<out>/loss_balance.md``.
 """
 
 from __future__ import annotations
@@ -24,17 +24,18 @@ from pathlib import Path
 from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import append_record, git_commit, machine_info, markdown_table, model_for_training  # noqa: E402
+from _common import (  # noqa: E402
+    append_record, git_commit, machine_info, markdown_table, model_for_training, training_run_dir,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
-RUNS = ROOT / "benchmarks" / "runs"
 PRESETS = ["matr_baseline", "strict_ds", "partial_ds", "partial_ds_dustbin", "chance"]
 
 
 def trained_checkpoint(dataset: str, budget: str, preset: str, seed: int) -> Path:
     """The last checkpoint of a ``benchmarks/train_matchers.py`` run; names the run if it is missing."""
-    path = RUNS / dataset / budget / f"{preset}-s{seed}" / "checkpoints" / "last.ckpt"
+    path = training_run_dir(dataset, budget, preset, seed) / "checkpoints" / "last.ckpt"
     if not path.is_file():
         raise SystemExit(f"no checkpoint {path}: train it first with benchmarks/train_matchers.py "
                          f"--dataset {dataset} --budget {budget} --presets {preset} --seeds {seed}")

@@ -26,7 +26,7 @@ from pathlib import Path
 from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import git_commit, machine_info, markdown_table, write_json  # noqa: E402
+from _common import git_commit, machine_info, markdown_table, training_run_dir, write_json  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 RECORDS = ROOT / "benchmarks" / "results" / "train_records.json"
@@ -48,10 +48,6 @@ def _key(record: dict[str, Any]) -> tuple:
 def _fine_chance_key(record: dict[str, Any]) -> tuple:
     """The key of the fine-chance record of a training record's run."""
     return (record["dataset"], record["budget"], record["preset"] + FINE_CHANCE, record["seed"], record["split"])
-
-
-def _run_dir(dataset: str, budget: str, preset: str, seed: int) -> Path:
-    return ROOT / "benchmarks" / "runs" / dataset / budget / f"{preset}-s{seed}"
 
 
 def _run_logged(command: list[str], threads: int, log_path: Path) -> tuple[int, float]:
@@ -78,7 +74,7 @@ def _record(dataset: str, split: str, preset: str, seed: int, budget: str, steps
 
 def run_one(dataset: str, budget: str, preset: str, seed: int, threads: int, extra: list[str]) -> list[dict[str, Any]]:
     """Trains one preset (resuming an interrupted run in the same folder) and returns its records."""
-    run_dir = _run_dir(dataset, budget, preset, seed)
+    run_dir = training_run_dir(dataset, budget, preset, seed)
     command = [
         str(ROOT / ".venv" / "bin" / "dmm-align"), "train", f"data={dataset}", f"model={preset}", f"seed={seed}",
         f"experiment={budget}", "logger=csv", f"hydra.run.dir={run_dir}", "trainer.enable_progress_bar=false",
@@ -107,7 +103,7 @@ def fine_chance_one(dataset: str, budget: str, preset: str, seed: int, steps: in
     Its records carry the preset ``<preset>+fine_chance``: chance on that run's own coarse stage, with the
     budget's extraction (the same cap, a random subset); ``steps`` are the trained run's.
     """
-    run_dir = _run_dir(dataset, budget, preset, seed)
+    run_dir = training_run_dir(dataset, budget, preset, seed)
     checkpoint = run_dir / "checkpoints" / "last.ckpt"
     if not checkpoint.is_file():
         print(f"no checkpoint {checkpoint.relative_to(ROOT)}: {preset} seed {seed} has no fine chance", flush=True)
@@ -304,7 +300,7 @@ def main() -> int:
                 if (args.dataset, args.budget, p, s, "test") not in done]
         if args.replace:
             for preset, seed in todo:
-                shutil.rmtree(_run_dir(args.dataset, args.budget, preset, seed), ignore_errors=True)
+                shutil.rmtree(training_run_dir(args.dataset, args.budget, preset, seed), ignore_errors=True)
         print(f"{len(todo)} run(s) to do, {args.jobs} at a time", flush=True)
         with ThreadPoolExecutor(max_workers=args.jobs) as pool:
             futures = [pool.submit(run_one, args.dataset, args.budget, p, s, args.threads, args.overrides) for p, s in todo]
