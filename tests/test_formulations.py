@@ -88,13 +88,21 @@ def test_strict_ds_marginals(shape: tuple[int, int]) -> None:
     assert (out.weights[~out.entry_mask] == 0).all()
 
 
-def test_partial_ds_marginals_at_most_one() -> None:
+def _partial_mass(formulation: PartialDS, row_mask: torch.Tensor, col_mask: torch.Tensor) -> torch.Tensor:
+    """(P,) the total mass s = sigmoid(mass_logit) * min(m', n') of each pair."""
+    capacity = torch.minimum(row_mask.sum(1), col_mask.sum(1)).float()
+    return torch.sigmoid(formulation.mass_logit.detach()) * capacity
+
+
+def test_partial_ds_marginals_at_most_one_and_total_mass() -> None:
     row_mask, col_mask = _masks(6, 9, 7)
-    scores = torch.randn(6, 9, 7, generator=torch.Generator().manual_seed(2)) * 3 + 1  # many rows saturate
-    out = PartialDS(iterations=100)(scores, row_mask, col_mask)
+    scores = torch.randn(6, 9, 7, generator=torch.Generator().manual_seed(2)) * 3  # peaked: rows saturate
+    formulation = PartialDS(iterations=200, init_mass=0.9)
+    out = formulation(scores, row_mask, col_mask)
     row_sum, col_sum = _inner_sums(out)
-    assert row_sum.max() <= 1 + 1e-4 and col_sum.max() <= 1 + 1e-4
+    assert row_sum.max() <= 1 + 1e-3 and col_sum.max() <= 1 + 1e-3
     assert row_sum[row_mask].max() > 0.99  # the constraint is active somewhere, not trivially met
+    torch.testing.assert_close(row_sum.sum(1), _partial_mass(formulation, row_mask, col_mask), atol=1e-4, rtol=0)
     # without a dustbin the last column / row hold the unmatched mass, the corner is empty
     unmatched = out.row_dustbin.exp()
     expected = (1 - row_sum).clamp_min(1e-6)
@@ -102,39 +110,60 @@ def test_partial_ds_marginals_at_most_one() -> None:
     assert torch.isneginf(out.log_assignment[:, -1, -1]).all()
 
 
-def test_partial_ds_low_scores_leave_rows_unmatched() -> None:
-    row_mask = torch.ones(1, 4, dtype=torch.bool)
-    col_mask = torch.ones(1, 3, dtype=torch.bool)
-    out = PartialDS(iterations=10)(torch.full((1, 4, 3), -6.0), row_mask, col_mask)
-    assert out.weights.sum(2).max() < 0.01
-    assert out.row_dustbin.exp().min() > 0.99
+def test_partial_ds_ignores_the_absolute_score_level() -> None:
+    """The total mass fixes the level: adding a constant to a pair's scores changes nothing."""
+    row_mask, col_mask = _masks(4, 6, 5, seed=3)
+    scores = torch.randn(4, 6, 5, generator=torch.Generator().manual_seed(3))
+    formulation = PartialDS(iterations=50)
+    low, high = formulation(scores - 6.0, row_mask, col_mask), formulation(scores + 6.0, row_mask, col_mask)
+    torch.testing.assert_close(low.weights, high.weights, atol=1e-5, rtol=0)
 
 
-def test_partial_ds_rows_start_inside_their_constraint() -> None:
-    """Equal scores give every row mass exp(init_offset) whatever the patch size: no row starts saturated."""
-    for num_points in (8, 64):
+def test_partial_ds_equal_scores_spread_the_mass_evenly() -> None:
+    """Equal scores give every entry s / (m' n'): row mass init_mass * min(m', n') / m', below 1."""
+    for num_points in (3, 8, 64):
         row_mask = torch.ones(1, 4, dtype=torch.bool)
         col_mask = torch.ones(1, num_points, dtype=torch.bool)
-        out = PartialDS(iterations=10, init_offset=-1.0)(torch.zeros(1, 4, num_points), row_mask, col_mask)
+        out = PartialDS(iterations=10, init_mass=0.5)(torch.zeros(1, 4, num_points), row_mask, col_mask)
         row_sum, _ = _inner_sums(out)
-        torch.testing.assert_close(row_sum, torch.full_like(row_sum, math.exp(-1.0)), atol=1e-5, rtol=0)
+        want = 0.5 * min(4, num_points) / 4
+        torch.testing.assert_close(row_sum, torch.full_like(row_sum, want), atol=1e-5, rtol=0)
+
+
+def _equal_scores_gradient(gt_col: list[int], init_mass: float = 0.5) -> tuple[torch.Tensor, PartialDS]:
+    """The loss gradient on zero scores (no row near 1) of 2 rows x 64 points with the given GT columns."""
+    num_points = 64
+    formulation = PartialDS(iterations=20, init_mass=init_mass)
+    scores = torch.zeros(1, 2, num_points, requires_grad=True)
+    out = formulation(scores, torch.ones(1, 2, dtype=torch.bool), torch.ones(1, num_points, dtype=torch.bool))
+    gt_row = torch.full((1, num_points), 2)
+    for row, col in enumerate(gt_col):
+        if col < num_points:
+            gt_row[0, col] = row
+    formulation.loss(out, torch.tensor([gt_col]), gt_row).backward()
+    return scores.grad[0], formulation
+
+
+def test_partial_ds_points_of_a_row_compete_before_it_saturates() -> None:
+    """Below saturation the GT terms raise the GT entries and lower every other entry of their rows."""
+    grad, _ = _equal_scores_gradient([3, 5])
+    gt = torch.zeros_like(grad, dtype=torch.bool)
+    gt[0, 3] = gt[1, 5] = True
+    assert (grad[gt] < 0).all() and (grad[~gt] > 0).all()
 
 
 def test_partial_ds_unmatched_rows_pull_their_scores_down_at_init() -> None:
     """The unmatched-mass term of a GT-unmatched row has a gradient at initialization (no dead zone)."""
-    num_points = 64
-    row_mask = torch.ones(1, 2, dtype=torch.bool)
-    col_mask = torch.ones(1, num_points, dtype=torch.bool)
-    formulation = PartialDS(iterations=20)
-    scores = torch.zeros(1, 2, num_points, requires_grad=True)
-    out = formulation(scores, row_mask, col_mask)
-    gt_col = torch.tensor([[3, num_points]])  # row 0 matched to point 3, row 1 unmatched
-    gt_row = torch.full((1, num_points), 2)
-    gt_row[0, 3] = 0
-    formulation.loss(out, gt_col, gt_row).backward()
-    assert (scores.grad[0, 1] > 0).all()  # descending lowers every score of the unmatched row
-    assert scores.grad[0, 0, 3] < 0  # and raises the GT entry of the matched row
-    assert formulation.offset.grad is not None and formulation.offset.grad != 0
+    grad, formulation = _equal_scores_gradient([3, 64], init_mass=0.25)
+    assert grad[0, 3] < 0  # descending raises the GT entry of the matched row
+    assert (grad[1] > 0).all()  # and lowers every score of the unmatched row
+    assert formulation.mass_logit.grad is not None and formulation.mass_logit.grad != 0
+
+
+def test_partial_ds_rejects_an_infeasible_mass() -> None:
+    for mass in (0.0, 1.0, 1.5):
+        with pytest.raises(ValueError, match="init_mass"):
+            PartialDS(init_mass=mass)
 
 
 def test_dustbin_marginals() -> None:

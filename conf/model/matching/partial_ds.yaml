@@ -1,4 +1,4 @@
-# Partial doubly stochastic: row and column marginals <= 1, no dustbin.
+# Partial doubly stochastic: row and column marginals <= 1, a learned total mass, no dustbin.
 defaults:
   - /model/coarse@coarse: default
   - /model/extraction@_here_: default
@@ -9,6 +9,5 @@ iterations: 100
 # fixed divisor of the fine scores before Sinkhorn (< 1 sharpens)
 temperature: 1.0
 extraction_threshold: 0.1
-# initial learnable kernel offset: kernel = scores / temperature + offset - log(points of the patch), so a
-# row of equal scores starts at mass exp(offset) < 1, inside its constraint
-init_offset: -1.0
+# initial learned fraction of the pair's largest matching, min(pixels, points), that its plan transports
+init_mass: 0.5

@@ -12,7 +12,7 @@ Marginals of the real m' x n' block (after the iterations):
 formulation                   row sums                        column sums
 ============================  ==============================  ==============================
 :class:`StrictDS`             min(m', n') / m'                min(m', n') / n'
-:class:`PartialDS`            <= 1                            <= 1
+:class:`PartialDS`            <= 1, all rows sum to s         <= 1, all columns sum to s
 :class:`PartialDSDustbin`     inner + dustbin = 1             inner + dustbin = 1
 :class:`MutualTopK`           hard mutual top-k x cosine      (not a transport plan)
 ============================  ==============================  ==============================
@@ -185,16 +185,21 @@ def log_sinkhorn(log_kernel: Tensor, log_mu: Tensor, log_nu: Tensor, iterations:
     return log_kernel + log_u[:, :, None] + log_v[:, None, :]
 
 
-def log_partial_sinkhorn(log_kernel: Tensor, iterations: int) -> Tensor:
-    """Partial transport: alternate KL projections onto {row sums <= 1} and {column sums <= 1}.
+def log_partial_sinkhorn(log_kernel: Tensor, log_mass: Tensor, iterations: int) -> Tensor:
+    """Entropic partial transport: the KL projection of exp(log_kernel) onto {row sums <= 1, column sums
+    <= 1, total mass = s} (Benamou et al. 2015, Sec. 5.2), by block coordinate ascent on its dual.
 
-    ``log_u = min(0, -logsumexp_row)``, ``log_v = min(0, -logsumexp_col)``: a row (column) is scaled down
-    only when its mass exceeds 1, so the absolute score level decides how much of a row is matched. The last
-    half-step projects the columns, so column sums are <= 1 exactly and row sums converge to <= 1.
+    The plan is ``kernel * u v^T * w`` with ``u, v <= 1`` and a scalar ``w`` per pair:
+    ``log_u = min(0, -log(w K v))``, ``log_v = min(0, -log(w K^T u))``, ``log_w = log s - log(u^T K v)``.
+    The total mass makes the entries of a pair compete from the start, as in a softmax over the pair, until a
+    row or column reaches 1; without it a row below 1 is the kernel itself and only saturated rows compete.
+    The last step projects the columns, so column sums are <= 1 exactly and the row sums and the total
+    converge to <= 1 and s.
 
     Args:
         log_kernel: (P, R, C) finite log kernel (padding at :func:`large_negative`).
-        iterations: number of (row, column) projection pairs.
+        log_mass: (P,) log total mass s, feasible when s < min(real rows, real columns).
+        iterations: number of (mass, row, column) steps.
 
     Returns:
         (P, R, C) log partial transport plan.
@@ -202,9 +207,11 @@ def log_partial_sinkhorn(log_kernel: Tensor, iterations: int) -> Tensor:
     log_v = log_kernel.new_zeros(log_kernel.shape[0], log_kernel.shape[2])
     log_u = log_kernel.new_zeros(log_kernel.shape[0], log_kernel.shape[1])
     for _ in range(iterations):
-        log_u = (-torch.logsumexp(log_kernel + log_v[:, None, :], dim=2)).clamp(max=0.0)
-        log_v = (-torch.logsumexp(log_kernel + log_u[:, :, None], dim=1)).clamp(max=0.0)
-    return log_kernel + log_u[:, :, None] + log_v[:, None, :]
+        log_scaled = log_kernel + log_u[:, :, None] + log_v[:, None, :]
+        log_w = log_mass - torch.logsumexp(log_scaled.flatten(1), dim=1)
+        log_u = (-log_w[:, None] - torch.logsumexp(log_kernel + log_v[:, None, :], dim=2)).clamp(max=0.0)
+        log_v = (-log_w[:, None] - torch.logsumexp(log_kernel + log_u[:, :, None], dim=1)).clamp(max=0.0)
+    return log_kernel + log_u[:, :, None] + log_v[:, None, :] + log_w[:, None, None]
 
 
 def _safe_log(x: Tensor) -> Tensor:
@@ -466,44 +473,44 @@ class StrictDS(_SinkhornFormulation):
 
 
 class PartialDS(_SinkhornFormulation):
-    """Partial doubly stochastic: row and column sums <= 1, no dustbin (:func:`log_partial_sinkhorn`).
+    """Partial doubly stochastic: row and column sums <= 1, a learned total mass, no dustbin
+    (:func:`log_partial_sinkhorn`).
 
-    The kernel is ``scores / temperature + offset - log n'`` with a learnable scalar ``offset``: the
-    ``- log n'`` makes a row of equal scores carry mass ``exp(offset)`` whatever the patch's point count n',
-    and ``offset`` (initialized below 0) starts every row inside its constraint. Without it a row of n'
-    points starts with mass about n' x exp(0) >> 1: every row constraint is active, so each row's sum is held
-    at 1 whatever its scores, the unmatched-mass term of a GT-unmatched row sits at its floor (or, just off
-    it, pulls with gradient 1 / (1 - row sum)), and the fine stage does not learn to rank
-    (``benchmarks/results/loss_balance.md``, ``benchmarks/README.md``). The offset plays the part the
-    dustbin score alpha plays in :class:`PartialDSDustbin`.
+    Each pair transports the mass ``s = sigmoid(mass_logit) * min(m', n')``, a learned fraction of the
+    largest matching the pair can hold, as in partial optimal transport. Without a total mass the projection
+    onto {sums <= 1} leaves every row below 1 as it is: the NLL of its GT entry then raises that entry alone
+    and pushes no other entry of the row down, so points compete only in saturated rows and the fine stage
+    learns to rank slowly. With it the absolute score level cancels and the pair's entries compete as in a
+    softmax until rows saturate.
 
     Loss: mean NLL over the GT matched entries and, for each GT-unmatched real row, the NLL of its unmatched
-    mass log(1 - row sum) (floored at ``UNMATCHED_EPS``, so each such term is at most -log(eps)). While a
-    row and its GT column are below mass 1, the NLL of the GT entry raises that entry alone: a row's points
-    compete only once it saturates, so this formulation learns to rank more slowly than the dustbin one.
+    mass log(1 - row sum) (floored at ``UNMATCHED_EPS``, so each such term is at most -log(eps)).
 
     Args:
-        iterations: number of (row, column) projection pairs.
-        temperature: fixed divisor of the scores (the offset is not divided).
-        init_offset: initial ``offset``; -1 starts a row of equal scores at mass exp(-1) = 0.37.
+        iterations: number of (mass, row, column) steps.
+        temperature: fixed divisor of the scores.
+        init_mass: initial mass fraction ``s / min(m', n')`` in (0, 1).
     """
 
-    def __init__(self, iterations: int = 100, temperature: float = 1.0, init_offset: float = -1.0) -> None:
+    def __init__(self, iterations: int = 100, temperature: float = 1.0, init_mass: float = 0.5) -> None:
         super().__init__(iterations, temperature)
-        self.offset = nn.Parameter(torch.tensor(float(init_offset)))
+        if not 0 < init_mass < 1:
+            raise ValueError(f"init_mass must be in (0, 1), got {init_mass}")
+        self.mass_logit = nn.Parameter(torch.tensor(math.log(init_mass / (1 - init_mass))))
 
     def forward(self, scores: Tensor, row_mask: Tensor, col_mask: Tensor) -> FineAssignment:
-        _, num_cols = _real_counts(row_mask, col_mask, scores.dtype)
-        shift = self.offset.to(scores.dtype) - torch.log(num_cols.clamp_min(1))  # (P,)
-        log_kernel = _masked_kernel(scores, row_mask, col_mask, self.temperature, shift)
-        log_plan = log_partial_sinkhorn(log_kernel, self.iterations)
+        num_rows, num_cols = _real_counts(row_mask, col_mask, scores.dtype)
+        log_capacity = _safe_log(torch.minimum(num_rows, num_cols))  # (P,)
+        log_mass = F.logsigmoid(self.mass_logit.to(scores.dtype)) + log_capacity
+        log_kernel = _masked_kernel(scores, row_mask, col_mask, self.temperature)
+        log_plan = log_partial_sinkhorn(log_kernel, log_mass, self.iterations)
         return _assemble_without_dustbin(log_plan, row_mask, col_mask, scores)
 
     def loss(self, assignment: FineAssignment, gt_col: Tensor, gt_row: Tensor) -> Tensor:
         return assignment_nll(assignment, gt_col, gt_row, unmatched_rows=True, unmatched_cols=False)
 
     def extra_repr(self) -> str:
-        return f"{super().extra_repr()}, offset={self.offset.detach().item():.3g}"
+        return f"{super().extra_repr()}, mass={torch.sigmoid(self.mass_logit.detach()).item():.3g}"
 
 
 class PartialDSDustbin(_SinkhornFormulation):

@@ -408,13 +408,13 @@ class StrictDSMatching(CoarseToFineMatching):
 
 @AXES["matching"].register("partial_ds")
 class PartialDSMatching(CoarseToFineMatching):
-    """Partial doubly stochastic: row and column marginals <= 1, no dustbin."""
+    """Partial doubly stochastic: row and column marginals <= 1, a learned total mass, no dustbin."""
 
     def __init__(
-        self, coarse: CoarseMatching, iterations: int = 100, temperature: float = 1.0, init_offset: float = -1.0,
+        self, coarse: CoarseMatching, iterations: int = 100, temperature: float = 1.0, init_mass: float = 0.5,
         extraction_threshold: float = 0.1, **kwargs,
     ) -> None:
-        super().__init__(coarse, PartialDS(iterations, temperature, init_offset), extraction_threshold, **kwargs)
+        super().__init__(coarse, PartialDS(iterations, temperature, init_mass), extraction_threshold, **kwargs)
 
 
 @AXES["matching"].register("partial_ds_dustbin")
