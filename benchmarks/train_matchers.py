@@ -10,6 +10,9 @@ benchmarks/runs/; each learned run's checkpoint is then evaluated with a random 
 already recorded is skipped, so the script can be resumed or extended over several sittings; ``--replace``
 retrains and replaces it), and the tables in benchmarks/README.md are regenerated from all records. The budget is an experiment config
 (conf/experiment/<budget>.yaml): steps, pair caps and RANSAC iterations, the same for every preset.
+
+A run killed before it was recorded resumes from its last checkpoint when the script runs again; its
+``wall_s`` sums its attempts, each killed one up to that checkpoint (``attempts.json`` in the run folder).
 """
 
 from __future__ import annotations
@@ -51,13 +54,49 @@ def _fine_chance_key(record: dict[str, Any]) -> tuple:
 
 
 def _run_logged(command: list[str], threads: int, log_path: Path) -> tuple[int, float]:
-    """Runs a dmm-align command with ``threads`` torch threads into ``log_path``; returns (exit code, wall s)."""
+    """Runs a dmm-align command with ``threads`` torch threads, appending to ``log_path``; returns (exit code,
+    wall s)."""
     env = {**os.environ, "OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads), "WANDB_MODE": "offline"}
     log_path.parent.mkdir(parents=True, exist_ok=True)
     started = time.perf_counter()
-    with log_path.open("w") as log:
+    with log_path.open("a") as log:
+        log.write(f"=== {time.strftime('%Y-%m-%d %H:%M:%S')} {' '.join(command[1:])}\n")
+        log.flush()
         result = subprocess.run(command, env=env, stdout=log, stderr=subprocess.STDOUT, cwd=ROOT)
     return result.returncode, time.perf_counter() - started
+
+
+ATTEMPTS = "attempts.json"
+"""A training run folder's log of its attempts: ``[{"started": epoch s, "counted_s": s}, ...]``."""
+
+
+def begin_attempt(run_dir: Path, now: float | None = None) -> float:
+    """Logs a new attempt of the run in ``run_dir``; returns the seconds that earlier attempts count.
+
+    An earlier attempt that did not finish (the process was killed) counts up to its run's last checkpoint,
+    where this attempt resumes; the steps after that checkpoint are trained again and counted again here.
+    """
+    now = time.time() if now is None else now
+    path = run_dir / ATTEMPTS
+    attempts = json.loads(path.read_text()) if path.is_file() else []
+    checkpoint = run_dir / "checkpoints" / "last.ckpt"
+    saved_at = checkpoint.stat().st_mtime if checkpoint.is_file() else None
+    for attempt in attempts:
+        if attempt.get("counted_s") is None:
+            reached = saved_at is not None and saved_at > attempt["started"]
+            attempt["counted_s"] = round(saved_at - attempt["started"], 1) if reached else 0.0
+    attempts.append({"started": now, "counted_s": None})
+    write_json(path, attempts)
+    return sum(attempt["counted_s"] for attempt in attempts[:-1])
+
+
+def end_attempt(run_dir: Path, wall: float) -> int:
+    """Counts the last attempt of the run in ``run_dir`` with its whole ``wall``; returns the attempts so far."""
+    path = run_dir / ATTEMPTS
+    attempts = json.loads(path.read_text())
+    attempts[-1]["counted_s"] = round(wall, 1)
+    write_json(path, attempts)
+    return len(attempts)
 
 
 def _record(dataset: str, split: str, preset: str, seed: int, budget: str, steps: int, wall: float, commit: str,
@@ -81,10 +120,13 @@ def run_one(dataset: str, budget: str, preset: str, seed: int, threads: int, ext
         "data.progress=false", *extra,
     ]
     commit = git_commit()
+    earlier = begin_attempt(run_dir)
     returncode, wall = _run_logged(command, threads, run_dir / "benchmark.log")
     if returncode != 0:
         print(f"FAILED {preset} seed {seed} (exit {returncode}); see {run_dir / 'benchmark.log'}", flush=True)
         return []
+    attempts = end_attempt(run_dir, wall)
+    wall += earlier
     config = (run_dir / "config.yaml").read_text()
     steps = next((int(line.split(":")[1]) for line in config.splitlines() if line.strip().startswith("max_steps:")), -1)
     records = [
@@ -92,7 +134,8 @@ def run_one(dataset: str, budget: str, preset: str, seed: int, threads: int, ext
                 json.loads((run_dir / name).read_text()))
         for split, name in (("val", "metrics_val.json"), ("test", "metrics.json"))
     ]
-    print(f"done {dataset}/{budget} {preset} seed {seed} in {wall:.0f} s: "
+    resumed = f" ({attempts} attempts)" if attempts > 1 else ""
+    print(f"done {dataset}/{budget} {preset} seed {seed} in {wall:.0f} s{resumed}: "
           + ", ".join(f"test {m} {records[1][m]}" for m in METRICS), flush=True)
     return records
 

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import importlib.util
+import json
+import os
 import sys
 from pathlib import Path
 from types import ModuleType
@@ -149,3 +151,21 @@ def test_loss_balance_names_initialization_and_trained_records_apart(tmp_path: P
     assert "| strict_ds | 0.4 | 1.9 |" in text
     with pytest.raises(SystemExit, match="no checkpoint .*partial_ds-s7"):
         module.trained_checkpoint("redkitchen", "no_such_budget", "partial_ds", 7)
+
+
+def test_a_resumed_run_counts_each_killed_attempt_up_to_its_last_checkpoint(
+    train_matchers: ModuleType, tmp_path: Path
+) -> None:
+    checkpoint = tmp_path / "checkpoints" / "last.ckpt"
+    assert train_matchers.begin_attempt(tmp_path, now=1000.0) == 0  # a fresh run
+    checkpoint.parent.mkdir()
+    checkpoint.write_text("")
+    os.utime(checkpoint, (1060.0, 1060.0))
+    # killed after its checkpoint at 1060 s; the second attempt resumes from that checkpoint
+    assert train_matchers.begin_attempt(tmp_path, now=1200.0) == 60.0
+    # killed again before it saved one: it counts nothing, its steps are trained again
+    assert train_matchers.begin_attempt(tmp_path, now=1300.0) == 60.0
+    assert train_matchers.end_attempt(tmp_path, 500.0) == 3
+    assert [a["counted_s"] for a in json.loads((tmp_path / "attempts.json").read_text())] == [
+        60.0, 0.0, 500.0
+    ]
