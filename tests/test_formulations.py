@@ -160,6 +160,20 @@ def test_partial_ds_unmatched_rows_pull_their_scores_down_at_init() -> None:
     assert formulation.mass_logit.grad is not None and formulation.mass_logit.grad != 0
 
 
+def test_partial_ds_saturated_unmatched_row_still_pulls_its_scores_down() -> None:
+    """A GT-unmatched row held at sum 1 by its constraint gets a gradient, bounded like an NLL's."""
+    formulation = PartialDS(iterations=200, init_mass=0.9)
+    scores = torch.zeros(1, 3, 4)
+    scores[0, 2] = 8.0  # row 2 wants far more than one unit of mass
+    scores.requires_grad_()
+    out = formulation(scores, torch.ones(1, 3, dtype=torch.bool), torch.ones(1, 4, dtype=torch.bool))
+    row_sum, _ = _inner_sums(out)
+    assert row_sum[0, 2] > 1 - 1e-4  # saturated
+    gt_col, gt_row = torch.tensor([[0, 1, 4]]), torch.tensor([[0, 1, 3, 3]])
+    formulation.loss(out, gt_col, gt_row).backward()
+    assert (scores.grad[0, 2] > 0).all() and scores.grad[0, 2].sum() <= 1
+
+
 def test_partial_ds_rejects_an_infeasible_mass() -> None:
     for mass in (0.0, 1.0, 1.5):
         with pytest.raises(ValueError, match="init_mass"):

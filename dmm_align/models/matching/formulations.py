@@ -24,6 +24,7 @@ to ``-inf`` only in the returned ``log_assignment``.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
@@ -77,6 +78,8 @@ class FineAssignment:
             entry must also beat its dustbin mass to be extracted).
         scores: (P, m, n) the formulation's input scores, for losses defined on them (mutual top-k) and for
             ranking correspondences across patch pairs (chance: its random confidences).
+        log_row_demand: (P, m) log of each row's mass before its row constraint clamps it (partial transport;
+            ``None`` elsewhere): the row sums to min(1, exp(log_row_demand)).
     """
 
     log_assignment: Tensor
@@ -85,6 +88,7 @@ class FineAssignment:
     col_mask: Tensor
     has_dustbin: bool = False
     scores: Tensor | None = None
+    log_row_demand: Tensor | None = None
 
     @property
     def num_rows(self) -> int:
@@ -185,7 +189,7 @@ def log_sinkhorn(log_kernel: Tensor, log_mu: Tensor, log_nu: Tensor, iterations:
     return log_kernel + log_u[:, :, None] + log_v[:, None, :]
 
 
-def log_partial_sinkhorn(log_kernel: Tensor, log_mass: Tensor, iterations: int) -> Tensor:
+def log_partial_sinkhorn(log_kernel: Tensor, log_mass: Tensor, iterations: int) -> tuple[Tensor, Tensor]:
     """Entropic partial transport: the KL projection of exp(log_kernel) onto {row sums <= 1, column sums
     <= 1, total mass = s} (Benamou et al. 2015, Sec. 5.2), by block coordinate ascent on its dual.
 
@@ -202,7 +206,8 @@ def log_partial_sinkhorn(log_kernel: Tensor, log_mass: Tensor, iterations: int) 
         iterations: number of (mass, row, column) steps.
 
     Returns:
-        (P, R, C) log partial transport plan.
+        (P, R, C) log partial transport plan and (P, R) log row demand ``log(w K v)``, each row's mass before
+        its constraint: the row sums to min(1, demand).
     """
     log_v = log_kernel.new_zeros(log_kernel.shape[0], log_kernel.shape[2])
     log_u = log_kernel.new_zeros(log_kernel.shape[0], log_kernel.shape[1])
@@ -211,7 +216,8 @@ def log_partial_sinkhorn(log_kernel: Tensor, log_mass: Tensor, iterations: int) 
         log_w = log_mass - torch.logsumexp(log_scaled.flatten(1), dim=1)
         log_u = (-log_w[:, None] - torch.logsumexp(log_kernel + log_v[:, None, :], dim=2)).clamp(max=0.0)
         log_v = (-log_w[:, None] - torch.logsumexp(log_kernel + log_u[:, :, None], dim=1)).clamp(max=0.0)
-    return log_kernel + log_u[:, :, None] + log_v[:, None, :] + log_w[:, None, None]
+    log_plan = log_kernel + log_u[:, :, None] + log_v[:, None, :] + log_w[:, None, None]
+    return log_plan, log_w[:, None] + torch.logsumexp(log_kernel + log_v[:, None, :], dim=2)
 
 
 def _safe_log(x: Tensor) -> Tensor:
@@ -483,8 +489,13 @@ class PartialDS(_SinkhornFormulation):
     learns to rank slowly. With it the absolute score level cancels and the pair's entries compete as in a
     softmax until rows saturate.
 
-    Loss: mean NLL over the GT matched entries and, for each GT-unmatched real row, the NLL of its unmatched
-    mass log(1 - row sum) (floored at ``UNMATCHED_EPS``, so each such term is at most -log(eps)).
+    Loss: mean NLL over the GT matched entries plus, over the GT-unmatched real rows, the mean of
+    log(1 + q), q = the row's demand (its mass before the row constraint): the NLL of "unmatched" with match
+    odds q. Its gradient in log q is q / (1 + q) < 1, also in a saturated row, whose sum the constraint holds
+    at 1 whatever its scores. The NLL of the unmatched mass, -log(1 - row sum), is flat there and pulls with
+    1 / (1 - row sum) just below. With that term, 4 of 8 training batches of a redkitchen checkpoint (seed 1,
+    step 2400) held GT-unmatched rows within 1e-4 of 1, and that run's losses had jumped back to their
+    initial values around step 2200 (``README.md``).
 
     Args:
         iterations: number of (mass, row, column) steps.
@@ -503,11 +514,17 @@ class PartialDS(_SinkhornFormulation):
         log_capacity = _safe_log(torch.minimum(num_rows, num_cols))  # (P,)
         log_mass = F.logsigmoid(self.mass_logit.to(scores.dtype)) + log_capacity
         log_kernel = _masked_kernel(scores, row_mask, col_mask, self.temperature)
-        log_plan = log_partial_sinkhorn(log_kernel, log_mass, self.iterations)
-        return _assemble_without_dustbin(log_plan, row_mask, col_mask, scores)
+        log_plan, log_row_demand = log_partial_sinkhorn(log_kernel, log_mass, self.iterations)
+        assignment = _assemble_without_dustbin(log_plan, row_mask, col_mask, scores)
+        return dataclasses.replace(assignment, log_row_demand=log_row_demand)
 
     def loss(self, assignment: FineAssignment, gt_col: Tensor, gt_row: Tensor) -> Tensor:
-        return assignment_nll(assignment, gt_col, gt_row, unmatched_rows=True, unmatched_cols=False)
+        if assignment.log_row_demand is None:
+            raise ValueError("PartialDS.loss needs the assignment's log_row_demand (from PartialDS.forward)")
+        match_loss = assignment_nll(assignment, gt_col, gt_row, unmatched_rows=False, unmatched_cols=False)
+        unmatched = assignment.row_mask & (gt_col == assignment.num_cols)
+        unmatched_terms = torch.where(unmatched, F.softplus(assignment.log_row_demand), 0.0)
+        return match_loss + unmatched_terms.sum() / unmatched.sum().clamp_min(1)
 
     def extra_repr(self) -> str:
         return f"{super().extra_repr()}, mass={torch.sigmoid(self.mass_logit.detach()).item():.3g}"
