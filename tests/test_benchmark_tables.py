@@ -169,3 +169,14 @@ def test_a_resumed_run_counts_each_killed_attempt_up_to_its_last_checkpoint(
     assert [a["counted_s"] for a in json.loads((tmp_path / "attempts.json").read_text())] == [
         60.0, 0.0, 500.0
     ]
+
+
+def test_loss_jumps_finds_a_rise_above_the_running_minimum() -> None:
+    module = _benchmark_script("loss_jumps")
+    falling = [(step, 1.0 - step / 1000) for step in range(0, 600, 20)]
+    assert module.largest_rise(falling, 100) == (0.0, 0)
+    jumped = [(step, 1.0 - step / 1000 if step < 300 else 0.9) for step in range(0, 600, 20)]
+    rise, step = module.largest_rise(jumped, 100)
+    # the lowest window mean is the one ending at step 280 (0.76); the highest after it is 0.9 from step 380
+    assert rise == pytest.approx(0.9 - 0.76) and step == 380
+    assert module.largest_rise(falling[:3], 100) is None
