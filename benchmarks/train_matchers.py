@@ -300,6 +300,7 @@ def write_readme(records: list[dict[str, Any]]) -> None:
         ("Inference latency, memory and scaling", "latency.md"),
         ("Loss balance", "loss_balance.md"),
         ("Fine-stage learnability", "fine_learnability.md"),
+        ("Loss jumps", "loss_jumps.md"),
         ("Extraction sweep", "extraction_sweep.md"),
     )
     for title, name in sections:
