@@ -230,14 +230,10 @@ def _real_counts(row_mask: Tensor, col_mask: Tensor, dtype: torch.dtype) -> tupl
     return row_mask.sum(1).to(dtype), col_mask.sum(1).to(dtype)
 
 
-def _masked_kernel(
-    scores: Tensor, row_mask: Tensor, col_mask: Tensor, temperature: float, shift: Tensor | None = None
-) -> Tensor:
-    """(P, m, n) scores / temperature (+ the (P,) ``shift`` of each pair) on real entries, padding at
-    :func:`large_negative`."""
+def _masked_kernel(scores: Tensor, row_mask: Tensor, col_mask: Tensor, temperature: float) -> Tensor:
+    """(P, m, n) scores / temperature on real entries, padding at :func:`large_negative`."""
     entry = row_mask[:, :, None] & col_mask[:, None, :]
-    kernel = scores / temperature if shift is None else scores / temperature + shift[:, None, None]
-    return torch.where(entry, kernel, large_negative(scores.dtype))
+    return torch.where(entry, scores / temperature, large_negative(scores.dtype))
 
 
 def _with_dustbin(inner: Tensor, dust_col: Tensor, dust_row: Tensor, corner: Tensor) -> Tensor:
