@@ -5,7 +5,7 @@
         --runs benchmarks/runs/archive/redkitchen-bench_redkitchen_hour-partial_ds-s1-offset_fine0.25
 
 For every run folder under ``benchmarks/runs/<dataset>/<budget>/`` (and every ``--runs`` folder) it reads
-the CSV log (``csv/version_0/metrics.csv``) and, for each training loss term, takes the mean over a sliding
+the CSV logs (``csv/version_*/metrics.csv``, one per attempt of a resumed run) and, for each training loss term, takes the mean over a sliding
 window of ``--window`` steps and its largest rise above the lowest window mean before it. A loss that
 training keeps lowering rises only by the noise of its batches; a jump that undoes training rises by about
 what training had gained. Writes ``<out>/loss_jumps.json`` (one record per dataset and budget, replaced on
@@ -30,14 +30,22 @@ TERMS = ("coarse", "fine")
 
 
 def read_train_curve(run_dir: Path, term: str) -> list[tuple[int, float]]:
-    """(step, value) of ``train/<term>`` in a run's CSV log, in logged order; empty when never logged."""
-    path = run_dir / "csv" / "version_0" / "metrics.csv"
-    if not path.is_file():
-        raise SystemExit(f"{path}: no CSV log (train with logger=csv)")
-    with path.open(newline="") as handle:
-        rows = list(csv.DictReader(handle))
+    """(step, value) of ``train/<term>`` in a run's CSV logs, in step order; empty when never logged.
+
+    A resumed run logs each attempt into the next ``csv/version_<k>``; an attempt's rows replace the steps
+    from its first one on, which the killed attempt had logged past its last checkpoint.
+    """
+    versions = sorted((run_dir / "csv").glob("version_*/metrics.csv"), key=lambda p: int(p.parent.name[8:]))
+    if not versions:
+        raise SystemExit(f"{run_dir / 'csv' / 'version_0' / 'metrics.csv'}: no CSV log (train with logger=csv)")
     key = f"train/{term}"
-    return [(int(row["step"]), float(row[key])) for row in rows if row.get(key)]
+    curve: list[tuple[int, float]] = []
+    for path in versions:
+        with path.open(newline="") as handle:
+            attempt = [(int(row["step"]), float(row[key])) for row in csv.DictReader(handle) if row.get(key)]
+        if attempt:
+            curve = [point for point in curve if point[0] < attempt[0][0]] + attempt
+    return curve
 
 
 def largest_rise(curve: list[tuple[int, float]], window: int) -> tuple[float, int] | None:

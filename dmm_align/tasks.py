@@ -68,9 +68,20 @@ def load_model_from_checkpoint(path: str | Path) -> RegistrationModule:
         raise KeyError(f"{path}: checkpoint carries no dmm-align config (key {CONFIG_KEY!r}); was it written by dmm-align?")
     stored = OmegaConf.create(checkpoint[CONFIG_KEY])
     model = instantiate(stored.model, _convert_="partial")
-    model.load_state_dict(checkpoint["state_dict"])
+    _load_weights(model, checkpoint["state_dict"], path)
     model.run_config = checkpoint[CONFIG_KEY]
     return model
+
+
+def _load_weights(model: RegistrationModule, state_dict: dict[str, torch.Tensor], path: Path) -> None:
+    """Loads ``state_dict`` into ``model``; a key mismatch names the checkpoint and the keys."""
+    result = model.load_state_dict(state_dict, strict=False)
+    if result.missing_keys or result.unexpected_keys:
+        raise KeyError(
+            f"{path}: checkpoint weights do not fit the model its config builds "
+            f"(missing {sorted(result.missing_keys)}, unexpected {sorted(result.unexpected_keys)}); "
+            "it was written by a version of dmm-align whose modules had other parameters"
+        )
 
 
 def _loggers(cfg: DictConfig) -> list[Any]:

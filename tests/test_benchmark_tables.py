@@ -180,3 +180,20 @@ def test_loss_jumps_finds_a_rise_above_the_running_minimum() -> None:
     # the lowest window mean is the one ending at step 280 (0.76); the highest after it is 0.9 from step 380
     assert rise == pytest.approx(0.9 - 0.76) and step == 380
     assert module.largest_rise(falling[:3], 100) is None
+
+
+def test_loss_jumps_stitches_the_attempts_of_a_resumed_run(tmp_path: Path) -> None:
+    module = _benchmark_script("loss_jumps")
+    attempts = {
+        0: [(19, 0.9), (39, 0.8), (59, 0.7)],  # killed after step 59, last checkpoint at step 40
+        1: [(39, 0.75), (59, 0.65), (79, 0.6)],
+    }
+    for version, rows in attempts.items():
+        folder = tmp_path / "csv" / f"version_{version}"
+        folder.mkdir(parents=True)
+        lines = ["epoch,step,train/coarse,val/IR"] + [f"0,{step},{value}," for step, value in rows]
+        (folder / "metrics.csv").write_text("\n".join(lines) + "\n")
+    assert module.read_train_curve(tmp_path, "coarse") == [(19, 0.9), (39, 0.75), (59, 0.65), (79, 0.6)]
+    assert module.read_train_curve(tmp_path, "fine") == []
+    with pytest.raises(SystemExit, match="no CSV log"):
+        module.read_train_curve(tmp_path / "missing", "coarse")

@@ -13,6 +13,7 @@ import torch
 from conftest import run_task
 from dmm_align.cli.main import main
 from dmm_align.paths import REPO_ROOT
+from dmm_align.tasks import load_model_from_checkpoint
 
 CLI = [sys.executable, "-m", "dmm_align.cli.main"]
 
@@ -88,3 +89,11 @@ def test_train_resume_and_eval_from_checkpoint(tmp_path: Path) -> None:
     chance_val = json.loads((chance_dir / "metrics_val.json").read_text())
     assert chance_val["split"] == "val" and chance_val["num_pairs"] == 2
     assert chance_val["overall"]["PIR"] == pytest.approx(learned_val["overall"]["PIR"])
+
+    # weights of an older module layout: the error names the file and the keys that do not fit
+    stored = torch.load(checkpoint, map_location="cpu", weights_only=False)
+    stored["state_dict"]["matching.offset"] = torch.zeros(())
+    old_checkpoint = tmp_path / "old.ckpt"
+    torch.save(stored, old_checkpoint)
+    with pytest.raises(KeyError, match=r"old\.ckpt: checkpoint weights do not fit .*unexpected \['matching\.offset'\]"):
+        load_model_from_checkpoint(old_checkpoint)
