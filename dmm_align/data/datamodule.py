@@ -121,7 +121,7 @@ class PairDataModule(L.LightningDataModule):
         if self.raw_root is not None:
             return self.raw_root
         default = getattr(self.reader, "default_raw_root", None)
-        raw_root = default(self.cache_dir) if default is not None else None
+        raw_root = default(self.cache_dir, self.progress) if default is not None else None
         if raw_root is None:
             raise DataError(None, f"data.root or data.raw_root must be set for dataset {self.name!r}")
         if not Path(raw_root).is_dir():

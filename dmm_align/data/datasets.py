@@ -24,10 +24,11 @@ class SyntheticRooms(SevenScenesReader):
         super().__init__(intrinsics)
         self.generator = dict(generator or {})
 
-    def default_raw_root(self, cache_dir: Path) -> Path:
+    def default_raw_root(self, cache_dir: Path, progress: bool = True) -> Path:
+        """The generated frames under ``cache_dir``, generated first if missing (``progress``: a bar over frames)."""
         from dmm_align.data.synthetic import SyntheticConfig, ensure_synthetic_benchmark
 
-        return ensure_synthetic_benchmark(SyntheticConfig.from_mapping(self.generator), Path(cache_dir))
+        return ensure_synthetic_benchmark(SyntheticConfig.from_mapping(self.generator), Path(cache_dir), progress)
 
 
 @AXES["dataset"].register("redkitchen")
@@ -50,7 +51,8 @@ class RedKitchenSample(SevenScenesReader):
         self.train_frames = tuple(train_frames)
         self.val_frames = tuple(val_frames)
 
-    def default_raw_root(self, cache_dir: Path) -> Path | None:
+    def default_raw_root(self, cache_dir: Path, progress: bool = True) -> Path | None:
+        """The shared sample's folder (nothing is generated: ``cache_dir`` and ``progress`` are unused)."""
         return resolve_path(self.default_root)
 
     def default_splits(self, root: Path) -> dict[str, list[str]]:
