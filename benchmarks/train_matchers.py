@@ -18,9 +18,11 @@ A run killed before it was recorded resumes from its last checkpoint when the sc
 from __future__ import annotations
 
 import argparse
+import ctypes
 import json
 import os
 import shutil
+import signal
 import subprocess
 import sys
 import time
@@ -53,6 +55,19 @@ def _fine_chance_key(record: dict[str, Any]) -> tuple:
     return (record["dataset"], record["budget"], record["preset"] + FINE_CHANCE, record["seed"], record["split"])
 
 
+def die_with_parent() -> None:
+    """Makes the calling (child) process receive SIGTERM when its parent dies (Linux; elsewhere a no-op).
+
+    A killed sweep then stops its training runs instead of leaving them to train unrecorded beside the next
+    sweep; their last checkpoints stay for the resume.
+    """
+    if sys.platform.startswith("linux"):
+        ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
+
+
+_PR_SET_PDEATHSIG = 1
+
+
 def _run_logged(command: list[str], threads: int, log_path: Path) -> tuple[int, float]:
     """Runs a dmm-align command with ``threads`` torch threads, appending to ``log_path``; returns (exit code,
     wall s)."""
@@ -62,7 +77,8 @@ def _run_logged(command: list[str], threads: int, log_path: Path) -> tuple[int, 
     with log_path.open("a") as log:
         log.write(f"=== {time.strftime('%Y-%m-%d %H:%M:%S')} {' '.join(command[1:])}\n")
         log.flush()
-        result = subprocess.run(command, env=env, stdout=log, stderr=subprocess.STDOUT, cwd=ROOT)
+        result = subprocess.run(command, env=env, stdout=log, stderr=subprocess.STDOUT, cwd=ROOT,
+                                preexec_fn=die_with_parent)
     return result.returncode, time.perf_counter() - started
 
 

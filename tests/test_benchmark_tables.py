@@ -5,7 +5,9 @@ from __future__ import annotations
 import importlib.util
 import json
 import os
+import subprocess
 import sys
+import time
 from pathlib import Path
 from types import ModuleType
 from typing import Any
@@ -197,3 +199,36 @@ def test_loss_jumps_stitches_the_attempts_of_a_resumed_run(tmp_path: Path) -> No
     assert module.read_train_curve(tmp_path, "fine") == []
     with pytest.raises(SystemExit, match="no CSV log"):
         module.read_train_curve(tmp_path / "missing", "coarse")
+
+
+def _running(pid: int) -> bool:
+    """Whether process ``pid`` exists and has not exited (a zombie waits only to be reaped)."""
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except FileNotFoundError:
+        return False
+    return state not in ("Z", "X")
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="the parent-death signal is Linux only")
+def test_a_killed_sweep_stops_its_training_run(tmp_path: Path) -> None:
+    pid_file = tmp_path / "child.pid"
+    sweep = (
+        "import subprocess, sys\n"
+        f"sys.path.insert(0, {str(REPO_ROOT / 'benchmarks')!r})\n"
+        "from train_matchers import die_with_parent\n"
+        "child = subprocess.Popen(['sleep', '60'], preexec_fn=die_with_parent)\n"
+        f"open({str(pid_file)!r}, 'w').write(str(child.pid))\n"
+        "child.wait()\n"
+    )
+    parent = subprocess.Popen([sys.executable, "-c", sweep])
+    deadline = time.monotonic() + 30
+    while not (pid_file.is_file() and pid_file.read_text()) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    child_pid = int(pid_file.read_text())
+    assert _running(child_pid)
+    parent.kill()
+    parent.wait()
+    while _running(child_pid) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert not _running(child_pid), f"the run (pid {child_pid}) outlived its killed sweep"

@@ -203,3 +203,29 @@ def test_config_from_mapping() -> None:
     assert SyntheticConfig().key() == SyntheticConfig(fx=585, room_size_min=[3, 3, 2.4]).key()
     assert SyntheticConfig().key() != SyntheticConfig(frames_per_room=7).key()
     assert len(SyntheticConfig().key()) == 12
+
+
+def test_shared_rooms_hold_one_sequence_per_split(tmp_path: Path) -> None:
+    shared = dataclasses.replace(TINY, shared_rooms=1, rooms_per_split=(0, 1, 0), frames_per_room=3)
+    bench = generate_synthetic_benchmark(shared, tmp_path / "shared", progress=False)
+    splits = json.loads((bench / "splits.json").read_text())
+    assert splits == {"train": ["room_000/seq-01"], "val": ["room_000/seq-02", "room_001/seq-01"],
+                      "test": ["room_000/seq-03"]}
+    assert sorted(path.name for path in (bench / "room_000").glob("seq-*")) == ["seq-01", "seq-02", "seq-03"]
+
+    # a shared room's training sequence is the train-only room of the same number, byte for byte
+    alone = generate_synthetic_benchmark(dataclasses.replace(shared, shared_rooms=0, rooms_per_split=(1, 0, 0)),
+                                         tmp_path / "alone", progress=False)
+    assert _files(bench / "room_000" / "seq-01") == _files(alone / "room_000" / "seq-01")
+    # the other sequences are other camera paths through the same room
+    train_start, val_start = (_frame(bench / "room_000" / seq, 0)[2] for seq in ("seq-01", "seq-02"))
+    assert np.linalg.norm(train_start[:3, 3] - val_start[:3, 3]) > 0.05
+
+    metadata = json.loads((bench / "synthetic.json").read_text())
+    assert metadata["rooms"]["room_000"]["num_frames"] == 9
+    assert SyntheticConfig.from_mapping(metadata["config"]) == shared
+    # the field's default leaves the key of benchmarks generated before it unchanged
+    assert SyntheticConfig().key() == "0ce3d7afa7ea"
+    assert shared.key() != dataclasses.replace(shared, shared_rooms=0).key()
+    with pytest.raises(ValueError, match="at least one room"):
+        SyntheticConfig(rooms_per_split=(0, 0, 0))

@@ -11,6 +11,11 @@ with open3d's ``RaycastingScene`` along a smooth camera path. The output reads l
     <out>/<room>/seq-01/frame-NNNNNN.depth.png   uint16 millimetres, 0 = no depth
     <out>/<room>/seq-01/frame-NNNNNN.pose.txt    4x4 camera-to-world, metres, OpenCV camera axes
 
+A room belongs to one split with its one sequence ``seq-01`` (val and test rooms are unseen in training, as
+RGB-D Scenes V2 splits scenes) or, with ``shared_rooms``, to every split with one sequence each
+(``seq-01`` train, ``seq-02`` val, ``seq-03`` test: other camera paths through the same room, as 7-Scenes
+splits the sequences of each scene).
+
 The world frame is z-up with the room spanning ``[0, W] x [0, D] x [0, H]``. Depth and colour are
 pixel-registered (the same rays), and pixel ``(x, y)`` is the ray through the pixel centre at integer
 coordinates, as :mod:`dmm_align.geometry.camera` assumes. Every random draw comes from a numpy Generator
@@ -40,6 +45,7 @@ from tqdm import tqdm
 __all__ = [
     "FORMAT_VERSION",
     "SEQUENCE_NAME",
+    "SPLIT_SEQUENCES",
     "SPLITS",
     "DEPTH_SCALE",
     "PATTERNS",
@@ -53,6 +59,7 @@ __all__ = [
     "render_frame",
     "room_rng",
     "room_names",
+    "split_sequences",
     "generate_synthetic_benchmark",
     "ensure_synthetic_benchmark",
 ]
@@ -60,6 +67,7 @@ __all__ = [
 FORMAT_VERSION = 1
 SEQUENCE_NAME = "seq-01"
 SPLITS = ("train", "val", "test")
+SPLIT_SEQUENCES = {"train": "seq-01", "val": "seq-02", "test": "seq-03"}  # the sequences of a shared room
 DEPTH_SCALE = 1000.0  # depth PNG units per metre
 PATTERNS = ("checker", "stripes", "bricks", "tiles", "wood", "noise", "dots")
 
@@ -90,8 +98,11 @@ class SyntheticConfig:
 
     Attributes:
         seed: master seed; rooms and frames draw from Generators seeded by (seed, room, stream, frame).
-        rooms_per_split: number of rooms in (train, val, test).
-        frames_per_room: frames of the single sequence ``seq-01`` of each room.
+        rooms_per_split: number of rooms in (train, val, test) only, each with one sequence ``seq-01``.
+        shared_rooms: number of rooms in every split, with one sequence per split
+            (:data:`SPLIT_SEQUENCES`). They are numbered first (``room_000``, ...); a shared room's
+            ``seq-01`` holds what a train-only room of the same number would.
+        frames_per_room: frames of each sequence.
         image_width: image width in pixels.
         image_height: image height in pixels.
         fx: focal length along x in pixels.
@@ -115,6 +126,7 @@ class SyntheticConfig:
 
     seed: int = 0
     rooms_per_split: tuple[int, int, int] = (4, 1, 2)
+    shared_rooms: int = 0
     frames_per_room: int = 60
     image_width: int = 640
     image_height: int = 480
@@ -153,8 +165,10 @@ class SyntheticConfig:
 
     def _validate(self) -> None:
         rooms = self.rooms_per_split
-        if len(rooms) != 3 or min(rooms) < 0 or sum(rooms) < 1:
-            raise ValueError(f"rooms_per_split must be 3 non-negative counts, not all 0: {rooms}")
+        if len(rooms) != 3 or min(rooms) < 0:
+            raise ValueError(f"rooms_per_split must be 3 non-negative counts: {rooms}")
+        if self.shared_rooms < 0 or self.num_rooms < 1:
+            raise ValueError(f"need at least one room: rooms_per_split {rooms}, shared_rooms {self.shared_rooms}")
         if self.frames_per_room < 1:
             raise ValueError(f"frames_per_room must be >= 1, got {self.frames_per_room}")
         if self.image_width < 8 or self.image_height < 8:
@@ -186,7 +200,7 @@ class SyntheticConfig:
     @property
     def num_rooms(self) -> int:
         """Total number of rooms over all splits."""
-        return sum(self.rooms_per_split)
+        return self.shared_rooms + sum(self.rooms_per_split)
 
     def intrinsics(self) -> np.ndarray:
         """Returns the (3, 3) camera matrix K."""
@@ -194,7 +208,10 @@ class SyntheticConfig:
 
     def key(self) -> str:
         """Short stable hash of the fields and :data:`FORMAT_VERSION` (12 hex characters)."""
-        payload = json.dumps({"format_version": FORMAT_VERSION, **dataclasses.asdict(self)}, sort_keys=True)
+        fields = dataclasses.asdict(self)
+        if not self.shared_rooms:  # benchmarks generated before the field existed keep their key
+            del fields["shared_rooms"]
+        payload = json.dumps({"format_version": FORMAT_VERSION, **fields}, sort_keys=True)
         return hashlib.sha1(payload.encode("utf-8")).hexdigest()[:12]
 
     def with_image_size(self, width: int, height: int) -> SyntheticConfig:
@@ -1034,18 +1051,30 @@ def render_frame(scene: o3d.t.geometry.RaycastingScene, room: Room, pose: np.nda
 
 def room_rng(config: SyntheticConfig, room_index: int, stream: int, frame: int | None = None
              ) -> np.random.Generator:
-    """The generator of one room's stream (0: geometry, 1: camera path, 2: frames, with ``frame``)."""
+    """The generator of one room's stream: 0 its geometry; for its sequence ``seq-0<k+1>``, 1 + 2k the
+    camera path and 2 + 2k the frames (with ``frame``)."""
     entropy = [config.seed, room_index, stream] + ([] if frame is None else [frame])
     return np.random.default_rng(np.random.SeedSequence(entropy))
 
 
 def room_names(config: SyntheticConfig) -> dict[str, list[str]]:
-    """Scene folder names per split: rooms are numbered consecutively over train, val, test."""
-    names, start = {}, 0
+    """Scene folder names per split: the shared rooms, then the split's own; numbered consecutively over
+    shared, train, val, test."""
+    shared = [f"room_{index:03d}" for index in range(config.shared_rooms)]
+    names, start = {}, config.shared_rooms
     for split, count in zip(SPLITS, config.rooms_per_split):
-        names[split] = [f"room_{index:03d}" for index in range(start, start + count)]
+        names[split] = shared + [f"room_{index:03d}" for index in range(start, start + count)]
         start += count
     return names
+
+
+def split_sequences(config: SyntheticConfig) -> dict[str, list[str]]:
+    """``"<room>/<sequence>"`` per split, as splits.json lists them."""
+    return {
+        split: [f"{name}/{SPLIT_SEQUENCES[split] if index < config.shared_rooms else SEQUENCE_NAME}"
+                for index, name in enumerate(names)]
+        for split, names in room_names(config).items()
+    }
 
 
 def _format_matrix(matrix: np.ndarray) -> str:
@@ -1069,31 +1098,42 @@ def _clear_camera_path(scene: o3d.t.geometry.RaycastingScene, rng: np.random.Gen
     raise RuntimeError("no camera path kept clear of the furniture; widen room_size_min")
 
 
-def _write_room(room_dir: Path, room_index: int, config: SyntheticConfig, on_frame: Callable[[], None]
-                ) -> dict[str, Any]:
-    """Builds, renders and writes one room; returns its summary for synthetic.json."""
-    room = build_room(room_rng(config, room_index, 0), config)
-    scene = build_raycasting_scene(room)
-    poses = _clear_camera_path(scene, room_rng(config, room_index, 1), room, config)
-    sequence_dir = room_dir / SEQUENCE_NAME
+def _write_sequence(sequence_dir: Path, scene: o3d.t.geometry.RaycastingScene, room: Room, room_index: int,
+                    config: SyntheticConfig, on_frame: Callable[[], None]) -> tuple[np.ndarray, list[float]]:
+    """Renders and writes one sequence of a room; returns its (N, 4, 4) poses and valid-depth fractions."""
+    k = int(sequence_dir.name.removeprefix("seq-")) - 1
+    poses = _clear_camera_path(scene, room_rng(config, room_index, 1 + 2 * k), room, config)
     sequence_dir.mkdir(parents=True)
-    (room_dir / "camera-intrinsics.txt").write_text(_format_matrix(config.intrinsics()))
     valid_fraction = []
     for frame, pose in enumerate(poses):
-        rgb, depth = render_frame(scene, room, pose, config, room_rng(config, room_index, 2, frame))
+        rgb, depth = render_frame(scene, room, pose, config, room_rng(config, room_index, 2 + 2 * k, frame))
         stem = f"frame-{frame:06d}"
         _write_image(sequence_dir / f"{stem}.color.png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
         _write_image(sequence_dir / f"{stem}.depth.png", depth)
         (sequence_dir / f"{stem}.pose.txt").write_text(_format_matrix(pose))
         valid_fraction.append(float(np.mean(depth > 0)))
         on_frame()
-    steps = np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=-1)
+    return poses, valid_fraction
+
+
+def _write_room(room_dir: Path, room_index: int, sequences: list[str], config: SyntheticConfig,
+                on_frame: Callable[[], None]) -> dict[str, Any]:
+    """Builds one room, renders and writes its ``sequences``; returns its summary for synthetic.json."""
+    room = build_room(room_rng(config, room_index, 0), config)
+    scene = build_raycasting_scene(room)
+    room_dir.mkdir(parents=True)
+    (room_dir / "camera-intrinsics.txt").write_text(_format_matrix(config.intrinsics()))
+    steps, valid_fraction = [], []
+    for sequence in sequences:
+        poses, valid = _write_sequence(room_dir / sequence, scene, room, room_index, config, on_frame)
+        steps.extend(np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=-1).tolist())
+        valid_fraction.extend(valid)
     return {
         "room_size": [round(float(extent), 6) for extent in room.size],
         "num_primitives": len(room.primitives),
         "num_furniture_primitives": len(room.furniture),
-        "num_frames": len(poses),
-        "mean_step_m": round(float(steps.mean()) if len(steps) else 0.0, 6),
+        "num_frames": len(valid_fraction),
+        "mean_step_m": round(float(np.mean(steps)) if steps else 0.0, 6),
         "mean_valid_depth_fraction": round(float(np.mean(valid_fraction)), 6),
     }
 
@@ -1118,14 +1158,17 @@ def generate_synthetic_benchmark(config: SyntheticConfig, out_dir: Path, progres
     if out_dir.exists() and (not out_dir.is_dir() or any(out_dir.iterdir())):
         raise FileExistsError(f"{out_dir} exists and is not an empty folder")
     out_dir.mkdir(parents=True, exist_ok=True)
-    names = room_names(config)
-    splits = {split: [f"{name}/{SEQUENCE_NAME}" for name in rooms] for split, rooms in names.items()}
-    total = config.num_rooms * config.frames_per_room
+    splits = split_sequences(config)
+    sequences: dict[str, list[str]] = {}
+    for entry in (entry for split in SPLITS for entry in splits[split]):
+        room_name, sequence = entry.split("/")
+        sequences.setdefault(room_name, []).append(sequence)
+    total = sum(len(names) for names in sequences.values()) * config.frames_per_room
     rooms: dict[str, Any] = {}
     with tqdm(total=total, desc="synthetic rooms", unit="frame", disable=not progress) as bar:
-        all_names = [name for split in SPLITS for name in names[split]]
-        for room_index, name in enumerate(all_names):
-            rooms[name] = _write_room(out_dir / name, room_index, config, lambda: bar.update(1))
+        for name in sorted(sequences):
+            room_index = int(name.removeprefix("room_"))
+            rooms[name] = _write_room(out_dir / name, room_index, sequences[name], config, lambda: bar.update(1))
     (out_dir / "splits.json").write_text(json.dumps(splits, indent=2) + "\n")
     metadata = {
         "format_version": FORMAT_VERSION,
