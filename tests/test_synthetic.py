@@ -217,9 +217,16 @@ def test_shared_rooms_hold_one_sequence_per_split(tmp_path: Path) -> None:
     alone = generate_synthetic_benchmark(dataclasses.replace(shared, shared_rooms=0, rooms_per_split=(1, 0, 0)),
                                          tmp_path / "alone", progress=False)
     assert _files(bench / "room_000" / "seq-01") == _files(alone / "room_000" / "seq-01")
-    # the other sequences are other camera paths through the same room
-    train_start, val_start = (_frame(bench / "room_000" / seq, 0)[2] for seq in ("seq-01", "seq-02"))
-    assert np.linalg.norm(train_start[:3, 3] - val_start[:3, 3]) > 0.05
+    # the other sequences are other camera paths through the same part of the room: they start at the
+    # training path's orbit angle and move the same way round
+    room = build_room(room_rng(shared, 0, 0), shared)
+    xmin, xmax, ymin, ymax = room.camera_region
+    center = np.array([(xmin + xmax) / 2, (ymin + ymax) / 2])
+    paths = {seq: np.stack([_frame(bench / "room_000" / seq, i)[2] for i in range(3)]) for seq in ("seq-01", "seq-02")}
+    angles = {seq: np.unwrap(np.arctan2(*(poses[:, 1::-1, 3] - center[::-1]).T)) for seq, poses in paths.items()}
+    assert not np.allclose(paths["seq-01"], paths["seq-02"], atol=1e-3)
+    assert abs(angles["seq-01"][0] - angles["seq-02"][0]) < 0.5
+    assert np.sign(angles["seq-01"][-1] - angles["seq-01"][0]) == np.sign(angles["seq-02"][-1] - angles["seq-02"][0])
 
     metadata = json.loads((bench / "synthetic.json").read_text())
     assert metadata["rooms"]["room_000"]["num_frames"] == 9

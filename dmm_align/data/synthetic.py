@@ -13,8 +13,8 @@ with open3d's ``RaycastingScene`` along a smooth camera path. The output reads l
 
 A room belongs to one split with its one sequence ``seq-01`` (val and test rooms are unseen in training, as
 RGB-D Scenes V2 splits scenes) or, with ``shared_rooms``, to every split with one sequence each
-(``seq-01`` train, ``seq-02`` val, ``seq-03`` test: other camera paths through the same room, as 7-Scenes
-splits the sequences of each scene).
+(``seq-01`` train, ``seq-02`` val, ``seq-03`` test: other camera paths through the same part of the room,
+as 7-Scenes splits the overlapping sequences of each scene).
 
 The world frame is z-up with the room spanning ``[0, W] x [0, D] x [0, H]``. Depth and colour are
 pixel-registered (the same rays), and pixel ``(x, y)`` is the ray through the pixel centre at integer
@@ -100,7 +100,7 @@ class SyntheticConfig:
         seed: master seed; rooms and frames draw from Generators seeded by (seed, room, stream, frame).
         rooms_per_split: number of rooms in (train, val, test) only, each with one sequence ``seq-01``.
         shared_rooms: number of rooms in every split, with one sequence per split
-            (:data:`SPLIT_SEQUENCES`). They are numbered first (``room_000``, ...); a shared room's
+            (:data:`SPLIT_SEQUENCES`); the val and test paths start where the training path starts. They are numbered first (``room_000``, ...); a shared room's
             ``seq-01`` holds what a train-only room of the same number would.
         frames_per_room: frames of each sequence.
         image_width: image width in pixels.
@@ -713,7 +713,14 @@ def _oscillation(rng: np.random.Generator, frames: np.ndarray, amplitude: float,
     return amplitude * np.sin(2 * np.pi * frames / rng.uniform(*period) + rng.uniform(0, 2 * np.pi))
 
 
-def camera_path(rng: np.random.Generator, room: Room, num_frames: int, config: SyntheticConfig) -> np.ndarray:
+def _orbit_of(poses: np.ndarray, center: np.ndarray) -> tuple[float, float]:
+    """(direction +-1, start angle) of a path's orbit about ``center``: from its (N, 4, 4) poses."""
+    angles = np.unwrap(np.arctan2(poses[:, 1, 3] - center[1], poses[:, 0, 3] - center[0]))
+    return (1.0 if angles[-1] >= angles[0] else -1.0), float(angles[0])
+
+
+def camera_path(rng: np.random.Generator, room: Room, num_frames: int, config: SyntheticConfig,
+                follow: np.ndarray | None = None) -> np.ndarray:
     """A smooth 7-Scenes-like camera trajectory inside the room's free region.
 
     The camera orbits the room centre on a wobbling ellipse inside ``room.camera_region`` at
@@ -726,6 +733,9 @@ def camera_path(rng: np.random.Generator, room: Room, num_frames: int, config: S
         room: the room.
         num_frames: number of poses.
         config: generation parameters.
+        follow: (M, 4, 4) poses of another path in the room: this one starts at the orbit angle where that
+            one starts and moves the same way round, so the two see mostly the same part of the room (its
+            radius, height and gaze oscillations are drawn anew).
 
     Returns:
         (num_frames, 4, 4) camera-to-world poses.
@@ -735,8 +745,11 @@ def camera_path(rng: np.random.Generator, room: Room, num_frames: int, config: S
     half = np.array([(xmax - xmin) / 2, (ymax - ymin) / 2])
     frames = np.arange(num_frames, dtype=np.float64)
     radius_scale = 0.7 + _oscillation(rng, frames, 0.15, (200, 400))
-    orbit_rate = config.camera_speed / (0.7 * half.mean()) * rng.choice([-1.0, 1.0])
-    orbit = rng.uniform(0, 2 * np.pi) + orbit_rate * frames + _oscillation(rng, frames, 0.15, (300, 500))
+    direction, start = rng.choice([-1.0, 1.0]), rng.uniform(0, 2 * np.pi)
+    if follow is not None:
+        direction, start = _orbit_of(follow, center)
+    orbit_rate = config.camera_speed / (0.7 * half.mean()) * direction
+    orbit = start + orbit_rate * frames + _oscillation(rng, frames, 0.15, (300, 500))
     position_xy = center + radius_scale[:, None] * half * np.stack([np.cos(orbit), np.sin(orbit)], axis=-1)
     low, high = config.camera_height
     height = (low + high) / 2 + _oscillation(rng, frames, (high - low) / 2 * 0.8, (250, 450))
@@ -1088,10 +1101,11 @@ def _write_image(path: Path, image: np.ndarray) -> None:
 
 
 def _clear_camera_path(scene: o3d.t.geometry.RaycastingScene, rng: np.random.Generator, room: Room,
-                       config: SyntheticConfig) -> np.ndarray:
-    """Draws camera paths until one keeps its distance from every surface."""
+                       config: SyntheticConfig, follow: np.ndarray | None = None) -> np.ndarray:
+    """Draws camera paths (following ``follow``, see :func:`camera_path`) until one keeps its distance from
+    every surface."""
     for _ in range(20):
-        poses = camera_path(rng, room, config.frames_per_room, config)
+        poses = camera_path(rng, room, config.frames_per_room, config, follow)
         centers = o3d.core.Tensor(poses[:, :3, 3].astype(np.float32))
         if scene.compute_distance(centers).numpy().min() >= _CAMERA_MIN_CLEARANCE:
             return poses
@@ -1099,10 +1113,12 @@ def _clear_camera_path(scene: o3d.t.geometry.RaycastingScene, rng: np.random.Gen
 
 
 def _write_sequence(sequence_dir: Path, scene: o3d.t.geometry.RaycastingScene, room: Room, room_index: int,
-                    config: SyntheticConfig, on_frame: Callable[[], None]) -> tuple[np.ndarray, list[float]]:
-    """Renders and writes one sequence of a room; returns its (N, 4, 4) poses and valid-depth fractions."""
+                    config: SyntheticConfig, on_frame: Callable[[], None], follow: np.ndarray | None = None
+                    ) -> tuple[np.ndarray, list[float]]:
+    """Renders and writes one sequence of a room (its path following ``follow``, see :func:`camera_path`);
+    returns its (N, 4, 4) poses and valid-depth fractions."""
     k = int(sequence_dir.name.removeprefix("seq-")) - 1
-    poses = _clear_camera_path(scene, room_rng(config, room_index, 1 + 2 * k), room, config)
+    poses = _clear_camera_path(scene, room_rng(config, room_index, 1 + 2 * k), room, config, follow)
     sequence_dir.mkdir(parents=True)
     valid_fraction = []
     for frame, pose in enumerate(poses):
@@ -1124,8 +1140,10 @@ def _write_room(room_dir: Path, room_index: int, sequences: list[str], config: S
     room_dir.mkdir(parents=True)
     (room_dir / "camera-intrinsics.txt").write_text(_format_matrix(config.intrinsics()))
     steps, valid_fraction = [], []
+    first = None  # a shared room's val and test paths follow its training path, as 7-Scenes sequences overlap
     for sequence in sequences:
-        poses, valid = _write_sequence(room_dir / sequence, scene, room, room_index, config, on_frame)
+        poses, valid = _write_sequence(room_dir / sequence, scene, room, room_index, config, on_frame, first)
+        first = poses if first is None else first
         steps.extend(np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=-1).tolist())
         valid_fraction.extend(valid)
     return {
