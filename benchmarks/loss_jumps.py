@@ -4,12 +4,13 @@
     python benchmarks/loss_jumps.py --dataset redkitchen --budget bench_redkitchen_hour \\
         --runs benchmarks/runs/archive/redkitchen-bench_redkitchen_hour-partial_ds-s1-offset_fine0.25
 
-For every run folder under ``benchmarks/runs/<dataset>/<budget>/`` (and every ``--runs`` folder) it reads
-the CSV logs (``csv/version_*/metrics.csv``, one per attempt of a resumed run) and, for each training loss term, takes the mean over a sliding
-window of ``--window`` steps and its largest rise above the lowest window mean before it. A loss that
-training keeps lowering rises only by the noise of its batches; a jump that undoes training rises by about
-what training had gained. Writes ``<out>/loss_jumps.json`` (one record per dataset and budget, replaced on
-rerun) and ``<out>/loss_jumps.md``. Reads logs only: no model runs, nothing depends on the machine.
+For every run folder under ``benchmarks/runs/<dataset>/<budget>/`` (and every ``--runs`` folder) it reads the
+CSV logs (``csv/version_*/metrics.csv``, one per attempt of a resumed run) and, for each training loss term,
+takes the mean over a sliding window of ``--window`` steps and its largest rise above the lowest window mean
+before it. A loss that training keeps lowering rises only by the noise of its batches; a jump that undoes
+training rises by about what training had gained. Writes ``<out>/loss_jumps.json`` (one record per dataset and
+budget, replaced on rerun) and ``<out>/loss_jumps.md``. Reads logs only: no model runs, nothing depends on the
+machine.
 """
 
 from __future__ import annotations

@@ -55,6 +55,9 @@ def _fine_chance_key(record: dict[str, Any]) -> tuple:
     return (record["dataset"], record["budget"], record["preset"] + FINE_CHANCE, record["seed"], record["split"])
 
 
+_PR_SET_PDEATHSIG = 1  # prctl option: the signal a process gets when its parent dies
+
+
 def die_with_parent() -> None:
     """Makes the calling (child) process receive SIGTERM when its parent dies (Linux; elsewhere a no-op).
 
@@ -63,9 +66,6 @@ def die_with_parent() -> None:
     """
     if sys.platform.startswith("linux"):
         ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
-
-
-_PR_SET_PDEATHSIG = 1
 
 
 def _run_logged(command: list[str], threads: int, log_path: Path) -> tuple[int, float]:

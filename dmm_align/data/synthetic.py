@@ -100,8 +100,9 @@ class SyntheticConfig:
         seed: master seed; rooms and frames draw from Generators seeded by (seed, room, stream, frame).
         rooms_per_split: number of rooms in (train, val, test) only, each with one sequence ``seq-01``.
         shared_rooms: number of rooms in every split, with one sequence per split
-            (:data:`SPLIT_SEQUENCES`); the val and test paths start where the training path starts. They are numbered first (``room_000``, ...); a shared room's
-            ``seq-01`` holds what a train-only room of the same number would.
+            (:data:`SPLIT_SEQUENCES`); their val and test paths start where the training path starts. They
+            are numbered first (``room_000``, ...); a shared room's ``seq-01`` holds what a train-only room
+            of the same number would.
         frames_per_room: frames of each sequence.
         image_width: image width in pixels.
         image_height: image height in pixels.
@@ -745,8 +746,8 @@ def camera_path(rng: np.random.Generator, room: Room, num_frames: int, config: S
     half = np.array([(xmax - xmin) / 2, (ymax - ymin) / 2])
     frames = np.arange(num_frames, dtype=np.float64)
     radius_scale = 0.7 + _oscillation(rng, frames, 0.15, (200, 400))
-    direction, start = rng.choice([-1.0, 1.0]), rng.uniform(0, 2 * np.pi)
-    if follow is not None:
+    direction, start = rng.choice([-1.0, 1.0]), rng.uniform(0, 2 * np.pi)  # drawn either way: the later
+    if follow is not None:  # draws, and so the oscillations, do not depend on ``follow``
         direction, start = _orbit_of(follow, center)
     orbit_rate = config.camera_speed / (0.7 * half.mean()) * direction
     orbit = start + orbit_rate * frames + _oscillation(rng, frames, 0.15, (300, 500))
@@ -1112,12 +1113,17 @@ def _clear_camera_path(scene: o3d.t.geometry.RaycastingScene, rng: np.random.Gen
     raise RuntimeError("no camera path kept clear of the furniture; widen room_size_min")
 
 
-def _write_sequence(sequence_dir: Path, scene: o3d.t.geometry.RaycastingScene, room: Room, room_index: int,
-                    config: SyntheticConfig, on_frame: Callable[[], None], follow: np.ndarray | None = None
-                    ) -> tuple[np.ndarray, list[float]]:
-    """Renders and writes one sequence of a room (its path following ``follow``, see :func:`camera_path`);
-    returns its (N, 4, 4) poses and valid-depth fractions."""
-    k = int(sequence_dir.name.removeprefix("seq-")) - 1
+def _room_sequences(config: SyntheticConfig) -> list[list[str]]:
+    """The sequences of each room, by room index: a shared room's three, then ``seq-01`` for the others."""
+    return [list(SPLIT_SEQUENCES.values()) if index < config.shared_rooms else [SEQUENCE_NAME]
+            for index in range(config.num_rooms)]
+
+
+def _write_sequence(sequence_dir: Path, k: int, scene: o3d.t.geometry.RaycastingScene, room: Room,
+                    room_index: int, config: SyntheticConfig, on_frame: Callable[[], None],
+                    follow: np.ndarray | None = None) -> tuple[np.ndarray, list[float]]:
+    """Renders and writes the room's ``k``-th sequence (its path following ``follow``, see
+    :func:`camera_path`); returns its (N, 4, 4) poses and valid-depth fractions."""
     poses = _clear_camera_path(scene, room_rng(config, room_index, 1 + 2 * k), room, config, follow)
     sequence_dir.mkdir(parents=True)
     valid_fraction = []
@@ -1139,11 +1145,11 @@ def _write_room(room_dir: Path, room_index: int, sequences: list[str], config: S
     scene = build_raycasting_scene(room)
     room_dir.mkdir(parents=True)
     (room_dir / "camera-intrinsics.txt").write_text(_format_matrix(config.intrinsics()))
-    steps, valid_fraction = [], []
-    first = None  # a shared room's val and test paths follow its training path, as 7-Scenes sequences overlap
-    for sequence in sequences:
-        poses, valid = _write_sequence(room_dir / sequence, scene, room, room_index, config, on_frame, first)
-        first = poses if first is None else first
+    steps, valid_fraction, first = [], [], None
+    for k, sequence in enumerate(sequences):
+        # a shared room's val and test paths follow its training path, as 7-Scenes sequences overlap
+        poses, valid = _write_sequence(room_dir / sequence, k, scene, room, room_index, config, on_frame, first)
+        first = poses if k == 0 else first
         steps.extend(np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=-1).tolist())
         valid_fraction.extend(valid)
     return {
@@ -1177,16 +1183,13 @@ def generate_synthetic_benchmark(config: SyntheticConfig, out_dir: Path, progres
         raise FileExistsError(f"{out_dir} exists and is not an empty folder")
     out_dir.mkdir(parents=True, exist_ok=True)
     splits = split_sequences(config)
-    sequences: dict[str, list[str]] = {}
-    for entry in (entry for split in SPLITS for entry in splits[split]):
-        room_name, sequence = entry.split("/")
-        sequences.setdefault(room_name, []).append(sequence)
-    total = sum(len(names) for names in sequences.values()) * config.frames_per_room
+    sequences = _room_sequences(config)
+    total = sum(map(len, sequences)) * config.frames_per_room
     rooms: dict[str, Any] = {}
     with tqdm(total=total, desc="synthetic rooms", unit="frame", disable=not progress) as bar:
-        for name in sorted(sequences):
-            room_index = int(name.removeprefix("room_"))
-            rooms[name] = _write_room(out_dir / name, room_index, sequences[name], config, lambda: bar.update(1))
+        for room_index, room_sequences in enumerate(sequences):
+            name = f"room_{room_index:03d}"
+            rooms[name] = _write_room(out_dir / name, room_index, room_sequences, config, lambda: bar.update(1))
     (out_dir / "splits.json").write_text(json.dumps(splits, indent=2) + "\n")
     metadata = {
         "format_version": FORMAT_VERSION,
