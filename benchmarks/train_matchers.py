@@ -26,6 +26,7 @@ import signal
 import subprocess
 import sys
 import time
+from collections import Counter
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
@@ -221,6 +222,15 @@ def _command_template(record: dict[str, Any]) -> str:
     return " ".join(words)
 
 
+def _machines(records: list[dict[str, Any]]) -> str:
+    """The machines a table's runs ran on, with how many of its runs (test records) each ran."""
+    runs_on = Counter(r["machine"] for r in records if r["split"] == "test")
+    if len(runs_on) == 1:
+        return f"Machine: {next(iter(runs_on))}"
+    return "Machines: " + "; ".join(f"{machine} ({count} run{'s' if count > 1 else ''})"
+                                    for machine, count in sorted(runs_on.items()))
+
+
 def tables(records: list[dict[str, Any]]) -> str:
     """The Markdown tables of every (dataset, budget), presets as rows, seeds aggregated."""
     sections = []
@@ -235,7 +245,7 @@ def tables(records: list[dict[str, Any]]) -> str:
             "",
             f"Metrics in percent: mean over seeds {seeds} (per seed in parentheses). Command of each run: "
             f"`dmm-align {_command_template(sample)}` (each record in `{RECORDS.relative_to(ROOT)}` has its "
-            f"own). Machine: {sample['machine']}. Code: commit{'s' if len(commits) > 1 else ''} {', '.join(commits)}.",
+            f"own). {_machines(rows_of)}. Code: commit{'s' if len(commits) > 1 else ''} {', '.join(commits)}.",
             "",
         ]
         chance = {(r["split"], r["seed"]): r for r in rows_of if r["preset"] == "chance"}

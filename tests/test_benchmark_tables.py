@@ -83,6 +83,13 @@ def test_table_cells_and_verdicts(train_matchers: ModuleType) -> None:
     assert rows["chance"][5] == "-" and rows["chance"][6] == "-"
 
 
+def test_the_header_names_every_machine_a_table_ran_on(train_matchers: ModuleType) -> None:
+    records = _records("val") + _records("test")
+    assert "Machine: test machine." in train_matchers.tables(records)
+    records = [{**r, "machine": "other machine"} if r["seed"] == 1 and r["preset"] == "chance" else r for r in records]
+    assert "Machines: other machine (1 run); test machine (9 runs)." in train_matchers.tables(records)
+
+
 def test_verdict_needs_every_seeds_baseline(train_matchers: ModuleType) -> None:
     records = [r for r in _records() if not (r["preset"] == "chance" and r["seed"] == 1)]
     records = [r for r in records if not (r["preset"] == "strict_ds" and r["seed"] == 1)]
