@@ -223,7 +223,8 @@ def test_shared_rooms_hold_one_sequence_per_split(tmp_path: Path) -> None:
     xmin, xmax, ymin, ymax = room.camera_region
     center = np.array([(xmin + xmax) / 2, (ymin + ymax) / 2])
     paths = {seq: np.stack([_frame(bench / "room_000" / seq, i)[2] for i in range(3)]) for seq in ("seq-01", "seq-02")}
-    angles = {seq: np.unwrap(np.arctan2(*(poses[:, 1::-1, 3] - center[::-1]).T)) for seq, poses in paths.items()}
+    angles = {seq: np.unwrap(np.arctan2(poses[:, 1, 3] - center[1], poses[:, 0, 3] - center[0]))
+              for seq, poses in paths.items()}
     assert not np.allclose(paths["seq-01"], paths["seq-02"], atol=1e-3)
     assert abs(angles["seq-01"][0] - angles["seq-02"][0]) < 0.5
     assert np.sign(angles["seq-01"][-1] - angles["seq-01"][0]) == np.sign(angles["seq-02"][-1] - angles["seq-02"][0])

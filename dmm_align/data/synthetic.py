@@ -1145,11 +1145,13 @@ def _write_room(room_dir: Path, room_index: int, sequences: list[str], config: S
     scene = build_raycasting_scene(room)
     room_dir.mkdir(parents=True)
     (room_dir / "camera-intrinsics.txt").write_text(_format_matrix(config.intrinsics()))
-    steps, valid_fraction, first = [], [], None
+    steps, valid_fraction, training_path = [], [], None
     for k, sequence in enumerate(sequences):
         # a shared room's val and test paths follow its training path, as 7-Scenes sequences overlap
-        poses, valid = _write_sequence(room_dir / sequence, k, scene, room, room_index, config, on_frame, first)
-        first = poses if k == 0 else first
+        poses, valid = _write_sequence(room_dir / sequence, k, scene, room, room_index, config, on_frame,
+                                       training_path)
+        if k == 0:
+            training_path = poses
         steps.extend(np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=-1).tolist())
         valid_fraction.extend(valid)
     return {
