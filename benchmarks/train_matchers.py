@@ -202,6 +202,13 @@ def _cell(values: list[float | None]) -> str:
     return f"{100 * mean:.1f} ({' / '.join(_percent(v) for v in values)})"
 
 
+def _seconds_cell(values: list[float | None]) -> str:
+    """Mean wall seconds over the known seeds, each seed's in parentheses ('-' where it has no run)."""
+    known = [v for v in values if v is not None]
+    per_seed = " / ".join("-" if v is None else f"{v:.0f}" for v in values)
+    return f"{sum(known) / len(known):.0f} ({per_seed})"
+
+
 def _verdict(runs: dict[int, dict[str, Any]], baselines: dict[int, dict[str, Any] | None], preset: str) -> str:
     """'yes' when every seed's IR and FMR exceed 3x its baseline's, '-' when a baseline is missing."""
     if preset == "chance" or any(baselines[s] is None for s in runs):
@@ -243,7 +250,7 @@ def tables(records: list[dict[str, Any]]) -> str:
         lines = [
             f"### {dataset}, budget `{budget}` ({sample['steps']} steps)",
             "",
-            f"Metrics in percent: mean over seeds {seeds} (per seed in parentheses). Command of each run: "
+            f"Metrics in percent, wall in seconds: mean over seeds {seeds} (per seed in parentheses). Command of each run: "
             f"`dmm-align {_command_template(sample)}` (each record in `{RECORDS.relative_to(ROOT)}` has its "
             f"own). {_machines(rows_of)}. Code: commit{'s' if len(commits) > 1 else ''} {', '.join(commits)}.",
             "",
@@ -264,8 +271,8 @@ def tables(records: list[dict[str, Any]]) -> str:
                 if not runs:
                     continue
                 values = {m: [runs[s][m] if s in runs else None for s in seeds] for m in METRICS}
-                walls = [runs[s]["wall_s"] for s in runs]
-                row = [preset, *(_cell(values[m]) for m in METRICS), f"{sum(walls) / len(walls):.0f}",
+                walls = [runs[s]["wall_s"] if s in runs else None for s in seeds]
+                row = [preset, *(_cell(values[m]) for m in METRICS), _seconds_cell(walls),
                        _verdict(runs, {s: chance.get((split, s)) for s in runs}, preset)]
                 if has_fine_chance:
                     own = {s: fine_chance.get((preset + FINE_CHANCE, split, s)) for s in runs}

@@ -75,7 +75,7 @@ def test_table_cells_and_verdicts(train_matchers: ModuleType) -> None:
     rows = _table_rows(text, "test")
     assert set(rows) == {"matr_baseline", "strict_ds", "chance"}
     ir, fmr, _, _, wall, verdict, fine_chance, fine_verdict = rows["matr_baseline"]
-    assert ir == "13.0 (12.0 / 14.0)" and fmr == "55.0 (60.0 / 50.0)" and wall == "100"
+    assert ir == "13.0 (12.0 / 14.0)" and fmr == "55.0 (60.0 / 50.0)" and wall == "100 (100 / 101)"
     assert verdict == "yes" and fine_verdict == "yes"
     assert fine_chance == "3.5 (3.0 / 4.0) / 0.0 (0.0 / 0.0)"
     # seed 1 of strict_ds: 5 % IR is below 3x chance's 3 % and 3x its fine chance's 3 %
@@ -97,7 +97,7 @@ def test_verdict_needs_every_seeds_baseline(train_matchers: ModuleType) -> None:
     assert rows["matr_baseline"][5] == "-"  # chance of seed 1 missing
     assert rows["matr_baseline"][7] == "yes"
     # a seed only some presets have shows as '-' in the others' cells
-    assert rows["strict_ds"][0] == "13.0 (13.0 / -)"
+    assert rows["strict_ds"][0] == "13.0 (13.0 / -)" and rows["strict_ds"][4] == "100 (100 / -)"
     assert rows["strict_ds"][7] == "yes"
 
 
