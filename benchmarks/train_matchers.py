@@ -250,9 +250,9 @@ def tables(records: list[dict[str, Any]]) -> str:
         lines = [
             f"### {dataset}, budget `{budget}` ({sample['steps']} steps)",
             "",
-            f"Metrics in percent, wall in seconds: mean over seeds {seeds} (per seed in parentheses). Command of each run: "
-            f"`dmm-align {_command_template(sample)}` (each record in `{RECORDS.relative_to(ROOT)}` has its "
-            f"own). {_machines(rows_of)}. Code: commit{'s' if len(commits) > 1 else ''} {', '.join(commits)}.",
+            f"Metrics in percent, wall in seconds: mean over seeds {seeds} (per seed in parentheses). "
+            f"Command of each run: `dmm-align {_command_template(sample)}` (each record in "
+            f"`{RECORDS.relative_to(ROOT)}` has its own). {_machines(rows_of)}. Code: commit{'s' if len(commits) > 1 else ''} {', '.join(commits)}.",
             "",
         ]
         chance = {(r["split"], r["seed"]): r for r in rows_of if r["preset"] == "chance"}
