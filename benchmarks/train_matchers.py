@@ -27,6 +27,7 @@ import subprocess
 import sys
 import time
 from collections import Counter
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
@@ -194,19 +195,16 @@ def _percent(value: float | None) -> str:
     return "-" if value is None else f"{100 * value:.1f}"
 
 
-def _cell(values: list[float | None]) -> str:
+def _seconds(value: float | None) -> str:
+    return "-" if value is None else f"{value:.0f}"
+
+
+def _cell(values: list[float | None], show: Callable[[float | None], str] = _percent) -> str:
+    """The mean over the known seeds, then each seed's value in parentheses ('-' where it has no run)."""
     known = [v for v in values if v is not None]
     if not known:
         return "-"
-    mean = sum(known) / len(known)
-    return f"{100 * mean:.1f} ({' / '.join(_percent(v) for v in values)})"
-
-
-def _seconds_cell(values: list[float | None]) -> str:
-    """Mean wall seconds over the known seeds, each seed's in parentheses ('-' where it has no run)."""
-    known = [v for v in values if v is not None]
-    per_seed = " / ".join("-" if v is None else f"{v:.0f}" for v in values)
-    return f"{sum(known) / len(known):.0f} ({per_seed})"
+    return f"{show(sum(known) / len(known))} ({' / '.join(show(v) for v in values)})"
 
 
 def _verdict(runs: dict[int, dict[str, Any]], baselines: dict[int, dict[str, Any] | None], preset: str) -> str:
@@ -252,7 +250,8 @@ def tables(records: list[dict[str, Any]]) -> str:
             "",
             f"Metrics in percent, wall in seconds: mean over seeds {seeds} (per seed in parentheses). "
             f"Command of each run: `dmm-align {_command_template(sample)}` (each record in "
-            f"`{RECORDS.relative_to(ROOT)}` has its own). {_machines(rows_of)}. Code: commit{'s' if len(commits) > 1 else ''} {', '.join(commits)}.",
+            f"`{RECORDS.relative_to(ROOT)}` has its own). {_machines(rows_of)}. "
+            f"Code: commit{'s' if len(commits) > 1 else ''} {', '.join(commits)}.",
             "",
         ]
         chance = {(r["split"], r["seed"]): r for r in rows_of if r["preset"] == "chance"}
@@ -272,7 +271,7 @@ def tables(records: list[dict[str, Any]]) -> str:
                     continue
                 values = {m: [runs[s][m] if s in runs else None for s in seeds] for m in METRICS}
                 walls = [runs[s]["wall_s"] if s in runs else None for s in seeds]
-                row = [preset, *(_cell(values[m]) for m in METRICS), _seconds_cell(walls),
+                row = [preset, *(_cell(values[m]) for m in METRICS), _cell(walls, _seconds),
                        _verdict(runs, {s: chance.get((split, s)) for s in runs}, preset)]
                 if has_fine_chance:
                     own = {s: fine_chance.get((preset + FINE_CHANCE, split, s)) for s in runs}
