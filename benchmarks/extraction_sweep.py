@@ -2,11 +2,13 @@
 
     python benchmarks/extraction_sweep.py benchmarks/runs/redkitchen/bench_redkitchen_1000/partial_ds_dustbin-s0/checkpoints/last.ckpt
 
-The checkpoint's model runs once per test batch; its fine assignment is then read with each extraction
-setting (weight threshold x per-sample cap ``max_correspondences`` x mutual check ``--mutual off on`` x what
-the cap ranks by, ``--rank weight score``; the dustbin veto as stored in the checkpoint or off with ``--no-dustbin-veto``), and ``chance`` swaps the fine formulation for a random point
-of the patch per pixel, capped the same way. IR and FMR follow the protocol (5 cm, 10 %); no pose is solved.
-It appends one record to ``<out>/extraction_sweep.json`` and rewrites ``extraction_sweep.md`` from all of
+The checkpoint's model encodes each test batch and runs its coarse stage once; its fine stage's local
+assignment is then read by one ``BestPerRow`` extraction per setting (weight threshold x per-sample cap
+``max_correspondences`` x mutual check ``--mutual off on`` x what the cap ranks by, ``--rank weight score``;
+the dustbin veto as stored in the checkpoint or off with ``--no-dustbin-veto``), and ``chance`` is a second
+fine stage with the model's fine-stage settings and a random point of the patch per pixel
+(``RandomAssignment(seed=0)``) on the same patch pairs, capped the same way. IR and FMR follow the
+protocol (5 cm, 10 %) on the extracted correspondences; no pose is solved. It appends one record to ``<out>/extraction_sweep.json`` and rewrites ``extraction_sweep.md`` from all of
 them. A benchmark, not a test: which settings to put into a training budget is for its records to show.
 """
 
@@ -26,7 +28,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import ROOT, append_record, git_commit, machine_info, markdown_table  # noqa: E402
 
 from dmm_align.metrics.registration import THRESHOLD_PRESETS, correspondence_residuals  # noqa: E402
-from dmm_align.models.matching.formulations import RandomAssignment  # noqa: E402
+from dmm_align.models.matching.extraction import BestPerRow  # noqa: E402
+from dmm_align.models.matching.fine import LocalMatching  # noqa: E402
+from dmm_align.models.matching.formulations import FineFormulation, MutualTopK, RandomAssignment  # noqa: E402
 from dmm_align.tasks import load_model_from_checkpoint  # noqa: E402
 
 
@@ -37,34 +41,81 @@ def _pair_ir(corr, batch, index: int, inlier_m: float) -> float:
     return float(((residual < inlier_m) & valid).double().mean()) if len(corr) else 0.0
 
 
+def fine_stage_like(fine: LocalMatching, formulation: FineFormulation) -> LocalMatching:
+    """A new fine stage with ``fine``'s settings (candidates, GT thresholds, descriptor loss) and another
+    formulation, in eval mode; ``fine`` itself is left as it is."""
+    return LocalMatching(
+        formulation,
+        num_candidates=fine.num_candidates,
+        distance_3d=fine.distance_3d,
+        distance_2d=fine.distance_2d,
+        gt_mutual=fine.gt_mutual,
+        descriptor_correspondences=fine.descriptor_correspondences,
+        descriptor_negative_3d=fine.descriptor_negative_3d,
+        descriptor_negative_2d=fine.descriptor_negative_2d,
+    ).eval()
+
+
+def learned_fine_stages(fine: LocalMatching, thresholds: list[float]) -> dict[float, LocalMatching]:
+    """The learned fine stage per extraction threshold: the model's own, except that a mutual top-k
+    formulation, whose minimal cosine is the extraction threshold (``model.fine.formulation.threshold:
+    ${model.extraction.threshold}``), gets a new formulation with that threshold."""
+    stages = {}
+    for threshold in dict.fromkeys(thresholds):
+        own = fine.formulation
+        if isinstance(own, MutualTopK) and own.threshold != threshold:
+            stages[threshold] = fine_stage_like(fine, MutualTopK(k=own.k, threshold=threshold, margins=own.margins))
+        else:
+            stages[threshold] = fine
+    return stages
+
+
 def sweep(
     ckpt: Path, thresholds: list[float], caps: list[int | None], mutuals: list[bool], ranks: list[str],
     veto: bool | None, max_pairs: int | None,
 ) -> list[dict[str, Any]]:
-    """One row per (source, threshold, cap, mutual, rank): mean IR, FMR and correspondence count over the test pairs."""
+    """One row per (source, threshold, cap, mutual, rank): mean IR, FMR and correspondence count over the test pairs.
+
+    Per test batch the model encodes and runs its coarse stage once; the learned fine stage (see
+    :func:`learned_fine_stages`) and a chance fine stage (``RandomAssignment(seed=0)`` with the model's
+    fine-stage settings) read the same patch pairs, and one ``BestPerRow`` per setting extracts from their
+    local assignments.
+    """
     model = load_model_from_checkpoint(ckpt).eval()
+    if not isinstance(model.fine, LocalMatching):
+        raise SystemExit(f"{ckpt}: the sweep needs a model with a local fine stage, got {type(model.fine).__name__}")
+    if veto is None:
+        if not isinstance(model.extraction, BestPerRow):
+            raise SystemExit(f"{ckpt}: the sweep reads the dustbin veto of a best_per_row extraction, got "
+                             f"{type(model.extraction).__name__}; pass --no-dustbin-veto")
+        veto = model.extraction.reject_dustbin_rows
     cfg = OmegaConf.create(model.run_config)
     if max_pairs is not None:
         cfg.data.max_pairs.test = max_pairs
     datamodule = instantiate(cfg.data, _convert_="partial")
     datamodule.setup("test")
     protocol = THRESHOLD_PRESETS["matr"]
-    matching = model.matching
-    if veto is not None:
-        matching.reject_dustbin_rows = veto
-    learned, chance = matching.formulation, RandomAssignment(seed=0)
+    learned = learned_fine_stages(model.fine, thresholds)
+    chance = fine_stage_like(model.fine, RandomAssignment(seed=0))
     settings = [("learned", t, c, u, r) for t in thresholds for c in caps for u in mutuals for r in ranks]
     settings += [("chance", 0.0, c, u, r) for c in caps for u in mutuals for r in ranks]
+    extractions = {
+        (threshold, cap, mutual, rank): BestPerRow(
+            threshold=threshold, reject_dustbin_rows=veto, mutual=mutual, max_correspondences=cap,
+            rank_by_score=rank == "score",
+        ).eval()
+        for _, threshold, cap, mutual, rank in settings
+    }
     per_pair: dict[tuple, list[tuple[float, int]]] = {s: [] for s in settings}
     with torch.no_grad():
         for batch in datamodule.test_dataloader():
-            img_feats = model.image_backbone(batch.image)
-            pcd_feats = model.point_backbone(batch.points, batch.lengths)
+            feats = model.encode(batch)
+            coarse = model.coarse(batch, feats)
+            assignments = {("learned", t): stage(batch, feats, coarse) for t, stage in learned.items()}
+            assignments["chance"] = chance(batch, feats, coarse)
             for source, threshold, cap, mutual, rank in settings:
-                matching.formulation = learned if source == "learned" else chance
-                matching.extraction_threshold, matching.max_correspondences = threshold, cap
-                matching.mutual_extraction, matching.rank_by_score = mutual, rank == "score"
-                corr = matching(batch, img_feats, pcd_feats).correspondences
+                assignment = assignments[("learned", threshold) if source == "learned" else "chance"]
+                corr = extractions[(threshold, cap, mutual, rank)](assignment, batch)
                 for b in range(batch.batch_size):
                     sample = corr.of_sample(b)
                     per_pair[(source, threshold, cap, mutual, rank)].append((_pair_ir(sample, batch, b, protocol.inlier_m), len(sample)))

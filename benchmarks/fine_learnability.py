@@ -11,7 +11,7 @@ training clouds, the budget's learning rate), in a plain loop so that every step
 candidate patch pairs that have a GT point:
 
 - ``top1`` / ``top1_chance``: the row's highest-scoring point is its GT point / the same for a random
-  point of the patch (the matcher's ``fine_top1`` diagnostics);
+  point of the patch (the fine stage's ``fine_top1`` diagnostics);
 - ``hit5`` / ``hit5_chance``: that point lies within 5 cm of the pixel lifted with the query depth (the IR
   criterion) / the fraction of the patch's points that do, which is what a random pick scores.
 
@@ -43,7 +43,7 @@ def hit_rates(fine: Any, depth: Any, intrinsics: Any, cloud_to_image: Any) -> tu
     """(hit5, hit5_chance) over the candidate rows whose pixel has a valid depth.
 
     Args:
-        fine: the matcher's ``FineMatches`` (P pairs, m rows, n columns).
+        fine: the fine stage's ``LocalAssignment`` (P pairs, m rows, n columns).
         depth: (B, H, W) query depth at the original resolution.
         intrinsics: (B, 3, 3).
         cloud_to_image: (B, 4, 4) GT poses.
@@ -105,13 +105,15 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         optimizer.zero_grad()
         output.loss.backward()
         optimizer.step()
-        fine = output.matching.fine
+        fine = output.rounds[0].assignment  # the fine stage's own assignment (before any refinement)
+        if fine is None:
+            raise SystemExit(f"model {args.preset!r} has no fine stage to measure")
         with torch.no_grad():
             hit5, hit5_chance = hit_rates(fine, batch.depth, batch.intrinsics, batch.cloud_to_image)
         window.append({
             **{name: float(value.detach()) for name, value in output.loss_terms.items()},
-            "top1": float(output.matching.diagnostics["fine_top1"]),
-            "top1_chance": float(output.matching.diagnostics["fine_top1_chance"]),
+            "top1": float(output.diagnostics["fine_top1"]),
+            "top1_chance": float(output.diagnostics["fine_top1_chance"]),
             "hit5": hit5, "hit5_chance": hit5_chance,
         })
         if step % args.every == 0 or step == args.steps:

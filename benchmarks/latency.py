@@ -10,29 +10,34 @@ RANSAC pose, which is also timed on synthetic correspondences of a realistic cou
 
 Input: a synthetic pair built here (no dataset): a room (back wall, floor, two boxes, a tilted panel) seen
 by a 480x640 camera with intrinsics 585/320/240; the depth map and a textured grayscale image are
-ray-cast from it, and the cloud is sampled on its surfaces (cloud frame = camera frame, 3 mm noise).
+ray-cast from it, and the cloud is sampled on its surfaces (cloud frame = camera frame, 3 mm noise). The
+pair carries its query depth and GT pose, as an evaluation batch does.
 
-Stages are timed in the order of ``RegistrationModule.model_step`` without copying any model code:
-forward hooks on ``matching.coarse`` and ``matching.formulation``, and timing wrappers around the matcher's
-helper functions (patches, ground truth, candidates, extraction), installed in this process only:
+Stages are read from the model's own profiler ranges, with no copy of the step's order here: each run is
+one inference step, ``model.model_step(batch, "test")`` under ``torch.no_grad`` and
+``torch.profiler.profile(activities=[ProfilerActivity.CPU])``, and each stage's time is the CPU time of
+its ``dmm.<stage>`` ranges (:mod:`dmm_align.profiling`; summed when a stage runs more than once, e.g.
+one ``dmm.extract`` per round of the loop). Nested names keep their full name (``dmm.encode.image``,
+``dmm.encode.points``); ``other`` is the step's time outside every range. The profiler records every op,
+which adds a few percent. Because the pair carries ground truth, ``dmm.coarse`` includes the patch
+overlaps and ``dmm.fine`` the per-pair GT assignment (losses / PIR), as in ``dmm-align eval``.
 
-- image encoder: ``image_backbone(image)``; point encoder: ``point_backbone(points, lengths)`` (of which
-  the radius-search pyramid);
-- coarse: image and node patches, the coarse attention (per sample), the patch-pair selection;
-- fine: everything else in the matcher except its ground truth: feature gathers, scores, the formulation,
-  top-k candidates, extraction;
-- ground truth in forward: patch overlaps and per-pair GT assignment from the query depth (losses / PIR;
-  computed at inference too);
-- pose: ``pose_solver`` (RANSAC P3P, at most 50000 iterations) on 2000 synthetic correspondences with 50%
-  inliers (in the total) and 10% inliers, and on the model's own correspondences (none with random weights).
+Besides the ranges, two parts are timed alone on the step's own inputs (not in the total): the point
+encoder's radius-search pyramid (``point_backbone.build_pyramid``) and the fine formulation on the step's
+patch-pair scores (``model.fine.formulation`` on the fine stage's ``LocalAssignment.scores`` and masks).
+The pose solver (RANSAC P3P, at most 50000 iterations) is also called alone on 2000 synthetic
+correspondences with 50% inliers (in the total, in place of ``dmm.pose``) and 10% inliers; ``dmm.pose``
+is the solver on the model's own correspondences (none with random weights).
 
 Each scale runs in a fresh subprocess, so its peak resident memory (``VmHWM``) is its own. The scaling test
 (also its own subprocess) grows the cloud at a fixed point density by adding rooms that the camera does not
 see, so nodes, and with a fixed number of patch pairs per node the candidate pairs, grow with the points
 while the image, patch size and patch points stay fixed; it reports time against points and the log-log
-slope of a least-squares fit (target <= 1.2). It is then rerun with glibc's mmap for large blocks off
-(:data:`NO_MMAP`), which separates the cost of page-faulting fresh large temporaries at every call from
-the algorithm's own growth.
+slope of a least-squares fit (target <= 1.2). The ``pairs_per_node`` rule is a second model built here
+whose coarse stage (a :class:`CoarseMatching` subclass with the model's coarse weights) pairs every usable
+node with its ``topk`` most similar patches; the other stages are the model's own. The test is then rerun
+with glibc's mmap for large blocks off (:data:`NO_MMAP`), which separates the cost of page-faulting fresh
+large temporaries at every call from the algorithm's own growth.
 
 Use ``--threads 1`` when other jobs share the cores: oversubscribed OpenMP threads make the many small ops
 of the Sinkhorn loops several times slower, and the numbers noisy.
@@ -50,9 +55,7 @@ import subprocess
 import sys
 import tempfile
 import time
-from collections import defaultdict
-from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from collections.abc import Callable
 from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
@@ -79,20 +82,39 @@ FORMULATION_PRESETS = {
     "partial_ds": "partial_ds",
     "partial_ds_dustbin": "partial_ds_dustbin",
 }
-STAGES = ("image_encoder", "point_encoder", "coarse", "fine", "ground_truth", "pose")
+STAGE_PREFIX = "dmm."
+"""The prefix of the step's profiler ranges (:data:`dmm_align.profiling.STAGE_PREFIX`)."""
+STEP_STAGES = tuple(
+    STAGE_PREFIX + name
+    for name in ("encode.image", "encode.points", "coarse", "fine", "extract", "hinge", "geometry", "refine",
+                 "teacher", "pose", "losses")
+)
+"""The stage ranges of ``RegistrationModule.model_step``, in step order; a range the profile lacks is 0."""
 STAGE_LABELS = {
-    "image_encoder": "image encoder",
-    "point_encoder": "point encoder",
-    "pyramid": "  of which radius-search pyramid",
-    "coarse": "coarse (patches, attention, selection)",
-    "fine": "fine (gathers, scores, formulation, candidates, extraction)",
-    "formulation": "  of which formulation",
-    "ground_truth": "ground truth in forward (patch overlaps, per-pair GT)",
+    "dmm.encode.image": "image encoder (`dmm.encode.image`)",
+    "dmm.encode.points": "point encoder (`dmm.encode.points`)",
+    "pyramid": "  radius-search pyramid, timed alone",
+    "dmm.coarse": "coarse: patches, attention, selection, patch GT (`dmm.coarse`)",
+    "dmm.fine": "fine: gathers, scores, formulation, per-pair GT, top-k (`dmm.fine`)",
+    "formulation": "  fine formulation alone on the step's scores",
+    "dmm.extract": "extraction (`dmm.extract`)",
+    "dmm.hinge": "hinge (`dmm.hinge`)",
+    "dmm.geometry": "geometry (`dmm.geometry`)",
+    "dmm.refine": "refinement (`dmm.refine`)",
+    "dmm.teacher": "teacher (`dmm.teacher`)",
+    "dmm.losses": "loss sum (`dmm.losses`)",
+    "other": "step outside the stage ranges",
     "pose": "pose: RANSAC P3P on synthetic correspondences",
-    "total": "total (rows above)",
-    "pose_model": "pose: RANSAC P3P on the model's correspondences",
-    "other": "refinement + hinge (none in this preset)",
+    "total": "total (rows above, less those timed alone)",
+    "dmm.pose": "pose: RANSAC P3P on the model's correspondences (`dmm.pose`)",
+    "step": "whole `model_step` under the profiler",
 }
+TOTAL_EXCLUDES = ("dmm.pose",)
+"""Stage ranges not in the total: the model's own pose is replaced by the solver on synthetic ones."""
+
+
+def _log(message: str, end: str = "\n") -> None:
+    print(message, end=end, flush=True)
 
 
 def _log(message: str, end: str = "\n") -> None:
@@ -271,134 +293,107 @@ def synthetic_correspondences(batch: Any, count: int, inlier_ratio: float, seed:
 
 
 # ----------------------------------------------------------------------------------------------------------
-# instrumentation
-
-
-class Clock:
-    """Accumulates wall time per name from module hooks and function wrappers (no nesting assumed)."""
-
-    def __init__(self) -> None:
-        self.seconds: dict[str, float] = defaultdict(float)
-        self.calls: dict[str, int] = defaultdict(int)
-        self.last_inputs: dict[str, tuple] = {}
-
-    def reset(self) -> None:
-        self.seconds.clear()
-        self.calls.clear()
-
-    def wrap(self, name: str, fn: Callable[..., Any], keep_inputs: bool = False) -> Callable[..., Any]:
-        def timed(*args: Any, **kwargs: Any) -> Any:
-            start = time.perf_counter()
-            try:
-                return fn(*args, **kwargs)
-            finally:
-                self.seconds[name] += time.perf_counter() - start
-                self.calls[name] += 1
-                if keep_inputs:
-                    self.last_inputs[name] = args
-
-        return timed
-
-    def hook(self, name: str, module: Any, keep_inputs: bool = False) -> list[Any]:
-        """Forward pre/post hooks on ``module`` adding its forward time to ``name``; returns the handles."""
-        start: list[float] = []
-
-        def pre(_module: Any, args: tuple) -> None:
-            start.append(time.perf_counter())
-            if keep_inputs:
-                self.last_inputs[name] = args
-
-        def post(_module: Any, _args: tuple, _output: Any) -> None:
-            self.seconds[name] += time.perf_counter() - start.pop()
-            self.calls[name] += 1
-
-        return [module.register_forward_pre_hook(pre), module.register_forward_hook(post)]
-
-
-MATCHER_FUNCTIONS = {
-    "image_patches": "patches",
-    "point_patches": "patches",
-    "fine_pixel_geometry": "ground_truth",
-    "patch_overlaps": "ground_truth",
-    "local_ground_truth": "ground_truth",
-    "topk_candidates": "candidates",
-    "extract_matches": "candidates",
-}
-"""Helpers that ``CoarseToFineMatching.forward`` looks up in its module at call time, and their bucket."""
-
-
-@contextmanager
-def instrumented(model: Any, clock: Clock, select: Callable[..., Any] | None = None) -> Iterator[None]:
-    """Times the matcher's parts into ``clock`` (and optionally replaces the coarse selection rule).
-
-    Buckets: ``coarse_attention`` (``matching.coarse`` forward), ``select``, ``formulation``
-    (``matching.formulation`` forward, inputs kept), ``patches``, ``ground_truth``, ``candidates`` and
-    ``pyramid`` (``point_backbone.build_pyramid``). Everything is restored on exit.
-    """
-    import dmm_align.models.matching.matchers as matchers
-
-    matching, coarse = model.matching, model.matching.coarse
-    handles = clock.hook("coarse_attention", coarse)
-    handles += clock.hook("formulation", matching.formulation, keep_inputs=True)
-    patched: list[tuple[Any, str, Any, bool]] = []
-
-    def patch(owner: Any, name: str, bucket: str, replacement: Callable[..., Any] | None = None) -> None:
-        own = name in vars(owner)
-        original = getattr(owner, name)
-        setattr(owner, name, clock.wrap(bucket, replacement or original))
-        patched.append((owner, name, original, own))
-
-    for name, bucket in MATCHER_FUNCTIONS.items():
-        if hasattr(matchers, name):
-            patch(matchers, name, bucket)
-        else:
-            _log(f"warning: matchers.{name} not found; its time counts as fine-stage glue")
-    patch(coarse, "select", "select", select)
-    if hasattr(model.point_backbone, "build_pyramid"):
-        patch(model.point_backbone, "build_pyramid", "pyramid")
-    try:
-        yield
-    finally:
-        for handle in handles:
-            handle.remove()
-        for owner, name, original, own in reversed(patched):
-            if own:
-                setattr(owner, name, original)
-            else:
-                delattr(owner, name)
-
-
-def pairs_per_node(coarse: Any) -> Callable[..., Any]:
-    """A selection rule for the scaling test: every usable node with its ``coarse.topk`` most similar
-    patches, so the candidate pairs grow with the nodes (the model's rule caps them near 3 per patch)."""
-    import torch
-
-    def select(similarity: Any, node_valid: Any) -> tuple[Any, Any]:
-        k = min(coarse.topk, similarity.shape[0])
-        img_patch = similarity.topk(k, dim=0).indices  # (k, N_c)
-        node = torch.arange(similarity.shape[1], device=similarity.device).expand(k, -1)
-        keep = node_valid[None].expand(k, -1)
-        return img_patch[keep], node[keep]
-
-    return select
-
-
-# ----------------------------------------------------------------------------------------------------------
-# measurement helpers
+# the step under the profiler
 
 
 def _ms(seconds: float) -> float:
     return round(seconds * 1000.0, 3)
 
 
+def profiled_step(model: Any, batch: Any) -> tuple[dict[str, float], float, Any]:
+    """One inference step, ``model.model_step(batch, "test")``, under the CPU profiler.
+
+    Returns:
+        the CPU time in ms of each stage range (:data:`STEP_STAGES`, 0 where it did not run, plus any other
+        ``dmm.*`` range under its full name), the step's wall time in seconds, and the step's output.
+    """
+    from torch.profiler import ProfilerActivity, profile
+
+    from dmm_align.profiling import STAGE_PREFIX as prefix
+
+    if prefix != STAGE_PREFIX:
+        raise RuntimeError(f"the step's profiler ranges start with {prefix!r}, not {STAGE_PREFIX!r}")
+    with profile(activities=[ProfilerActivity.CPU]) as prof:
+        start = time.perf_counter()
+        output = model.model_step(batch, "test")
+        wall = time.perf_counter() - start
+    stages = dict.fromkeys(STEP_STAGES, 0.0)
+    for event in prof.events():
+        if event.name.startswith(STAGE_PREFIX):
+            stages[event.name] = stages.get(event.name, 0.0) + event.cpu_time_total / 1000.0  # us -> ms
+    return {name: round(value, 3) for name, value in stages.items()}, wall, output
+
+
+def formulation_inputs(batch: Any, output: Any) -> tuple | None:
+    """The fine formulation's inputs in this step, read from the fine stage's own assignment (round 0):
+    ``(scores, row_mask, col_mask, pair_seeds)``; None without a fine stage."""
+    from dmm_align.models.matching.fine import pair_seeds
+
+    assignment = output.rounds[0].assignment
+    if assignment is None:
+        return None
+    return assignment.scores, assignment.row_mask, assignment.col_mask, pair_seeds(batch, assignment.pair_batch)
+
+
+def time_alone(fn: Callable[[], Any]) -> float:
+    """Seconds of one call of ``fn``."""
+    start = time.perf_counter()
+    fn()
+    return time.perf_counter() - start
+
+
+def pairs_per_node_coarse(cfg: Any, coarse: Any) -> Any:
+    """A new coarse stage for the scaling test: the model's coarse settings and weights, with a selection
+    rule that pairs every usable node with its ``topk`` most similar patches, so the candidate pairs grow
+    with the nodes (the model's rule, mutual top-k, caps them near 3 per patch)."""
+    import torch
+    from omegaconf import OmegaConf
+
+    from dmm_align.models.matching.coarse import CoarseMatching
+
+    class PairsPerNodeCoarse(CoarseMatching):
+        @torch.no_grad()
+        def select(self, similarity: Any, node_valid: Any) -> tuple[Any, Any]:
+            k = min(self.topk, similarity.shape[0])
+            img_patch = similarity.topk(k, dim=0).indices  # (k, N_c)
+            node = torch.arange(similarity.shape[1], device=similarity.device).expand(k, -1)
+            keep = node_valid[None].expand(k, -1)
+            return img_patch[keep], node[keep]
+
+    settings = OmegaConf.to_container(cfg.model.coarse, resolve=True)
+    variant = PairsPerNodeCoarse(**{key: value for key, value in settings.items() if not key.startswith("_")})
+    variant.load_state_dict(coarse.state_dict())
+    return variant.eval()
+
+
+def with_coarse(model: Any, coarse: Any) -> Any:
+    """A new model of ``model``'s stages with another coarse stage (``model`` is left as it is)."""
+    from dmm_align.models.module import RegistrationModule
+
+    return RegistrationModule(
+        image_backbone=model.image_backbone, point_backbone=model.point_backbone, coarse=coarse,
+        fine=model.fine, extraction=model.extraction, refinement=model.refinement, hinge=model.hinge,
+        geometry=model.geometry, teacher=model.teacher, pose_solver=model.pose_solver,
+        loop_iterations=model.loop_iterations, loss_weights=model.loss_weights,
+        optimizer=model.optimizer_factory, scheduler=model.scheduler_factory,
+        val_ransac_iterations=model.val_ransac_iterations, calibrate_neighbors=model.calibrate_neighbors,
+        name=model.preset_name,
+    ).eval()
+
+
+# ----------------------------------------------------------------------------------------------------------
+# measurement helpers
+
+
 def summarize(runs: list[dict[str, float]]) -> dict[str, dict[str, float]]:
-    """Per key: median, min, max over the runs (ms)."""
-    keys = runs[0].keys()
+    """Per key: median, min, max over the runs (ms); a key missing from a run (a range that did not run
+    then) counts as 0 there."""
+    keys = list(dict.fromkeys(key for r in runs for key in r))
     return {
         key: {
-            "median": round(statistics.median(r[key] for r in runs), 3),
-            "min": round(min(r[key] for r in runs), 3),
-            "max": round(max(r[key] for r in runs), 3),
+            "median": round(statistics.median(r.get(key, 0.0) for r in runs), 3),
+            "min": round(min(r.get(key, 0.0) for r in runs), 3),
+            "max": round(max(r.get(key, 0.0) for r in runs), 3),
         }
         for key in keys
     }
@@ -424,18 +419,15 @@ def count_params(module: Any) -> int:
     return sum(p.numel() for p in module.parameters())
 
 
+PARAMETER_STAGES = (
+    "image_backbone", "point_backbone", "coarse", "fine", "extraction", "refinement", "hinge", "geometry",
+    "teacher", "pose_solver",
+)
+
+
 def parameter_counts(model: Any) -> dict[str, int]:
-    """Parameters per component, and their total."""
-    matching = model.matching
-    counts = {
-        "image_backbone": count_params(model.image_backbone),
-        "point_backbone": count_params(model.point_backbone),
-        "coarse": count_params(matching.coarse) if hasattr(matching, "coarse") else 0,
-        "formulation": count_params(matching.formulation) if hasattr(matching, "formulation") else 0,
-    }
-    counts["matching_other"] = count_params(matching) - counts["coarse"] - counts["formulation"]
-    for name in ("refinement", "hinge", "distillation", "pose_solver"):
-        counts[name] = count_params(getattr(model, name))
+    """Parameters per stage of the model, and their total."""
+    counts = {name: count_params(getattr(model, name)) for name in PARAMETER_STAGES}
     counts["total"] = count_params(model)
     return counts
 
@@ -459,88 +451,56 @@ def build(preset: str, scale: str) -> tuple[Any, Any]:
 
 
 def timed_pass(
-    model: Any,
-    batch: Any,
-    clock: Clock,
-    pose_corrs: dict[str, Any],
-    img_feats: Any = None,
-    pcd_feats: Any = None,
-) -> tuple[dict[str, float], dict[str, Any]]:
-    """One inference pass in ``model_step`` order, printing each stage's time as it ends.
+    model: Any, batch: Any, pose_corrs: dict[str, Any]
+) -> tuple[dict[str, float], dict[str, Any], tuple | None]:
+    """One profiled inference step, then the parts timed alone, printing each stage's time.
 
-    Returns the stage times (ms) and counts (points, nodes, patch pairs, correspondences).
+    Returns the times (ms: every stage range, ``other``, ``step``, ``pyramid``, ``formulation``, the
+    synthetic poses, ``total``), the counts (points, nodes, patch pairs, correspondences) and the fine
+    formulation's inputs of this step (None without a fine stage).
 
     Args:
-        model: the built model, inside :func:`instrumented` with ``clock``.
+        model: the built model, in eval mode, inside ``torch.no_grad``.
         batch: the pair.
-        clock: the clock of the instrumentation.
         pose_corrs: synthetic correspondences to time the pose solver on, by result key (``pose`` first).
-        img_feats, pcd_feats: precomputed encoder outputs (that encoder is then not run and gets 0 ms).
     """
-    clock.reset()
-    t = time.perf_counter
-
-    def show(name: str, seconds: float) -> None:
-        _log(f" {name} {seconds * 1000:.0f} ms", end="")
-
-    start = t()
-    if img_feats is None:
-        img_feats = model.image_backbone(batch.image)
-        show("image", t() - start)
-    t_img = t()
-    if pcd_feats is None:
-        pcd_feats = model.point_backbone(batch.points, batch.lengths)
-        show("point", t() - t_img)
-    t_pcd = t()
-    matching = model.matching(batch, img_feats, pcd_feats)
-    t_match = t()
-    s = clock.seconds
-    coarse = s["patches"] + s["coarse_attention"] + s["select"]
-    fine = (t_match - t_pcd) - coarse - s["ground_truth"]
-    show("coarse", coarse)
-    show("fine", fine)
-    show("(formulation", s["formulation"])
-    _log(")", end="")
-    show("ground-truth", s["ground_truth"])
-    matching = model.refinement(matching, batch)
-    hinge = model.hinge(matching.correspondences, batch)
-    t_other = t()
-    pose_model = model.pose_solver(hinge.correspondences.detach(), batch.intrinsics, batch.batch_size)
-    t_pose_model = t()
+    stages, wall, output = profiled_step(model, batch)
+    for name in ("dmm.encode.image", "dmm.encode.points", "dmm.coarse", "dmm.fine"):
+        _log(f" {name[len(STAGE_PREFIX):]} {stages[name]:.0f} ms", end="")
+    build_pyramid = getattr(model.point_backbone, "build_pyramid", None)
+    pyramid = time_alone(lambda: build_pyramid(batch.points, batch.lengths)) if build_pyramid else 0.0
+    inputs = formulation_inputs(batch, output)
+    formulation = time_alone(lambda: model.fine.formulation(*inputs)) if inputs is not None else 0.0
+    _log(f" (formulation alone {formulation * 1000:.0f} ms)", end="")
     pose_times, pose_inliers = {}, {}
     for key, corr in pose_corrs.items():
-        begin = t()
+        begin = time.perf_counter()
         pose = model.pose_solver(corr, batch.intrinsics, batch.batch_size)
-        pose_times[key] = _ms(t() - begin)
+        pose_times[key] = _ms(time.perf_counter() - begin)
         pose_inliers[key] = int(pose.num_inliers[0]) if pose.num_inliers is not None else None
-        show(key, t() - begin)
+        _log(f" {key} {pose_times[key]:.0f} ms", end="")
+    step = _ms(wall)
     times = {
-        "image_encoder": _ms(t_img - start),
-        "point_encoder": _ms(t_pcd - t_img),
-        "pyramid": _ms(s["pyramid"]),
-        "coarse": _ms(coarse),
-        "coarse_attention": _ms(s["coarse_attention"]),
-        "fine": _ms(fine),
-        "formulation": _ms(s["formulation"]),
-        "candidates": _ms(s["candidates"]),
-        "ground_truth": _ms(s["ground_truth"]),
-        "matching": _ms(t_match - t_pcd),
-        "other": _ms(t_other - t_match),
-        "pose_model": _ms(t_pose_model - t_other),
+        **stages,
+        "other": round(max(step - sum(stages.values()), 0.0), 3),
+        "step": step,
+        "pyramid": _ms(pyramid),
+        "formulation": _ms(formulation),
         **pose_times,
     }
-    times["total"] = round(sum(times.get(k, 0.0) for k in (*STAGES, "other")), 3)
-    fine_inputs = clock.last_inputs.get("formulation")
+    in_total = [name for name in stages if name not in TOTAL_EXCLUDES]
+    times["total"] = round(sum(times[name] for name in in_total) + times["other"] + times.get("pose", 0.0), 3)
+    assignment = output.rounds[0].assignment
     counts = {
         "points": int(batch.points.shape[0]),
-        "nodes": int(pcd_feats.points_c.shape[0]),
-        "patch_pairs": int(fine_inputs[0].shape[0]) if fine_inputs else 0,
-        "fine_matrix": list(fine_inputs[0].shape[1:]) if fine_inputs else [],
-        "model_correspondences": len(hinge.correspondences),
-        "model_pose_success": bool(pose_model.success[0]),
+        "nodes": int(output.coarse.node_patches.node_valid.shape[0]) if output.coarse is not None else 0,
+        "patch_pairs": int(assignment.scores.shape[0]) if assignment is not None else 0,
+        "fine_matrix": list(assignment.scores.shape[1:]) if assignment is not None else [],
+        "model_correspondences": len(output.correspondences),
+        "model_pose_success": bool(output.pose.success[0]) if output.pose is not None else False,
         "synthetic_pose_inliers": pose_inliers,
     }
-    return times, counts
+    return times, counts, inputs
 
 
 def pose_inputs(batch: Any, count: int, ratios: list[float]) -> dict[str, Any]:
@@ -550,17 +510,21 @@ def pose_inputs(batch: Any, count: int, ratios: list[float]) -> dict[str, Any]:
 
 
 def repeat(
-    label: str, repeats: int, fn: Callable[[], tuple[dict[str, float], dict[str, Any]]]
-) -> tuple[list[dict[str, float]], dict[str, Any]]:
-    """One warm-up then ``repeats`` timed calls of ``fn`` (which prints its stages), one line per call."""
-    runs, counts = [], {}
+    label: str, repeats: int, fn: Callable[[], tuple[dict[str, float], dict[str, Any], tuple | None]]
+) -> tuple[list[dict[str, float]], dict[str, Any], tuple | None]:
+    """One warm-up then ``repeats`` timed calls of ``fn`` (which prints its stages), one line per call.
+
+    Returns the timed runs, the last call's counts and its formulation inputs.
+    """
+    runs, counts, inputs = [], {}, None
     for index in range(repeats + 1):
         _log(f"[{label}] {'warm-up' if index == 0 else f'run {index}/{repeats}'}:", end="")
-        times, counts = fn()
+        inputs = None  # the previous call's tensors go before the next call allocates its own
+        times, counts, inputs = fn()
         _log("")
         if index:
             runs.append(times)
-    return runs, counts
+    return runs, counts, inputs
 
 
 def formulation_times(
@@ -571,18 +535,19 @@ def formulation_times(
     names: list[str] | None = None,
     iterations: int | None = None,
 ) -> dict[str, Any]:
-    """Each formulation on the same captured ``(scores, row_mask, col_mask)``.
+    """Each formulation on the same captured ``(scores, row_mask, col_mask, pair_seeds)``.
 
     ``repeats`` timed runs after a warm-up; when the warm-up itself takes over a second it counts as the
     first run (warm-up effects are milliseconds, and Sinkhorn at the paper scale takes seconds).
 
     Args:
         scale: the scale of the formulation configs.
-        inputs: the formulation's inputs, captured by :func:`instrumented`.
+        inputs: the formulation's inputs, read from a step's fine assignment (:func:`formulation_inputs`).
         repeats: timed runs.
         label: progress prefix.
         names: formulations to time (default all of :data:`FORMULATION_PRESETS`).
-        iterations: overrides the Sinkhorn iterations (the scaling test; cost is linear in them).
+        iterations: the Sinkhorn iterations of the formulations that have them (the scaling test; cost is
+            linear in them), given when building the formulation.
     """
     import torch
     from hydra.utils import instantiate
@@ -594,9 +559,9 @@ def formulation_times(
         preset = FORMULATION_PRESETS[name]
         cfg = compose("eval", overrides(preset, scale))
         torch.manual_seed(0)
-        formulation = instantiate(cfg.model.matching, _convert_="partial").formulation.eval()
-        if iterations is not None and hasattr(formulation, "iterations"):
-            formulation.iterations = int(iterations)
+        node = cfg.model.fine.formulation
+        extra = {"iterations": int(iterations)} if iterations is not None and "iterations" in node else {}
+        formulation = instantiate(node, _convert_="partial", **extra).eval()
         runs: list[float] = []
         warm = False
         while len(runs) < repeats:
@@ -634,12 +599,10 @@ def worker_scale(
     num_points = int(cfg.scale.point_cap)
     batch = make_batch(num_points, net_hw)
     pose_corrs = pose_inputs(batch, pose_count, pose_ratios)
-    clock = Clock()
     _log(f"[{scale}] image {net_hw[0]}x{net_hw[1]}, {num_points} points, {repeats} runs after 1 warm-up")
-    with torch.no_grad(), instrumented(model, clock):
-        runs, counts = repeat(scale, repeats, lambda: timed_pass(model, batch, clock, pose_corrs))
+    with torch.no_grad():
+        runs, counts, inputs = repeat(scale, repeats, lambda: timed_pass(model, batch, pose_corrs))
         memory_inference = memory_status()
-        inputs = clock.last_inputs["formulation"]
     result = {
         "scale": scale,
         "input": {
@@ -662,7 +625,7 @@ def worker_scale(
             "peak_inference": memory_inference["peak_rss_mib"],
         },
     }
-    if formulations:
+    if formulations and inputs is not None:
         with torch.no_grad():
             result["formulations"] = formulation_times(scale, inputs, repeats, scale)
         result["memory_mib"]["peak_with_formulations"] = memory_status()["peak_rss_mib"]
@@ -697,39 +660,29 @@ def worker_scaling(
 
     cfg, model = build("matr_baseline", scale)
     net_hw = (int(cfg.scale.image_height), int(cfg.scale.image_width))
-    clock = Clock()
+    models = {"model_selection": model}
+    if "pairs_per_node" in modes:
+        models["pairs_per_node"] = with_coarse(model, pairs_per_node_coarse(cfg, model.coarse))
     rows = []
     with torch.no_grad():
-        base = make_batch(ROOM_POINTS, net_hw, 1)
-        img_feats = model.image_backbone(base.image)  # the same image at every size
         for size in sizes:
             rooms = max(1, round(size / ROOM_POINTS))
             batch = make_batch(size, net_hw, rooms)
             label = f"scaling {size}"
             _log(f"[{label}] {rooms} room(s), {repeats} runs after 1 warm-up")
             row: dict[str, Any] = {"points": size, "rooms": rooms}
-            encoder_runs: list[dict[str, float]] = []
-            with instrumented(model, clock):
-                for index in range(repeats + 1):
-                    clock.reset()
-                    start = time.perf_counter()
-                    pcd_feats = model.point_backbone(batch.points, batch.lengths)
-                    elapsed = time.perf_counter() - start
-                    times = {"point_encoder": _ms(elapsed), "pyramid": _ms(clock.seconds["pyramid"])}
-                    _log(f"[{label}] point encoder {'warm-up' if index == 0 else f'run {index}/{repeats}'}: "
-                         f"{times['point_encoder']:.0f} ms")
-                    if index:
-                        encoder_runs.append(times)
-            row["point_encoder"] = {"runs_ms": encoder_runs, "summary_ms": summarize(encoder_runs)}
-            rules = {"pairs_per_node": pairs_per_node(model.matching.coarse), "model_selection": None}
             for mode in modes:
-                select = rules[mode]
-                with instrumented(model, clock, select):
-                    run = lambda: timed_pass(model, batch, clock, {}, img_feats, pcd_feats)  # noqa: E731
-                    runs, counts = repeat(f"{label} {mode}", repeats, run)
-                    inputs = clock.last_inputs.pop("formulation")
+                run = lambda: timed_pass(models[mode], batch, {})  # noqa: E731
+                runs, counts, inputs = repeat(f"{label} {mode}", repeats, run)
+                for times in runs:
+                    times["matching"] = round(times["dmm.coarse"] + times["dmm.fine"] + times["dmm.extract"], 3)
                 row[mode] = {"counts": counts, "runs_ms": runs, "summary_ms": summarize(runs)}
-                if mode == "pairs_per_node" and formulations:
+                if "point_encoder" not in row:  # the point encoder does not depend on the selection rule
+                    encoder_runs = [
+                        {"point_encoder": times["dmm.encode.points"], "pyramid": times["pyramid"]} for times in runs
+                    ]
+                    row["point_encoder"] = {"runs_ms": encoder_runs, "summary_ms": summarize(encoder_runs)}
+                if mode == "pairs_per_node" and formulations and inputs is not None:
                     row[mode]["formulations"] = formulation_times(
                         scale, inputs, repeats, label, formulations, sinkhorn_iterations
                     )
@@ -745,6 +698,10 @@ def worker_scaling(
     }
 
 
+SCALING_KEYS = {"coarse": "dmm.coarse", "fine": "dmm.fine", "formulation": "formulation", "matching": "matching"}
+"""The scaling test's slopes (keys) and the run times they are fitted on (values)."""
+
+
 def scaling_slopes(rows: list[dict[str, Any]]) -> dict[str, Any]:
     """Log-log slopes against points of the median times (and counts), per selection mode."""
     sizes = [row["points"] for row in rows]
@@ -753,21 +710,22 @@ def scaling_slopes(rows: list[dict[str, Any]]) -> dict[str, Any]:
         return round(loglog_slope(sizes, values), 3)
 
     encoder = [row["point_encoder"]["summary_ms"] for row in rows]
+    first_mode = next(mode for mode in ("pairs_per_node", "model_selection") if mode in rows[0])
     slopes: dict[str, Any] = {
         "point_encoder": slope([summary["point_encoder"]["median"] for summary in encoder]),
         "pyramid": slope([summary["pyramid"]["median"] for summary in encoder]),
-        "nodes": slope([row["pairs_per_node"]["counts"]["nodes"] for row in rows]),
+        "nodes": slope([row[first_mode]["counts"]["nodes"] for row in rows]),
     }
     for mode in ("pairs_per_node", "model_selection"):
         if mode not in rows[0]:
             continue
         slopes[mode] = {
-            key: slope([row[mode]["summary_ms"][key]["median"] for row in rows])
-            for key in ("coarse", "fine", "formulation", "ground_truth", "matching")
+            key: slope([row[mode]["summary_ms"][name]["median"] for row in rows])
+            for key, name in SCALING_KEYS.items()
         }
         pairs = [row[mode]["counts"]["patch_pairs"] for row in rows]
         slopes[mode]["patch_pairs"] = slope(pairs)
-        fine = [row[mode]["summary_ms"]["fine"]["median"] for row in rows]
+        fine = [row[mode]["summary_ms"]["dmm.fine"]["median"] for row in rows]
         varied = len(set(pairs)) > 1
         slopes[mode]["fine_against_pairs"] = round(loglog_slope(pairs, fine), 3) if varied else None
         for name in rows[0][mode].get("formulations", {}):
@@ -785,16 +743,22 @@ def _fmt(value: float) -> str:
 
 
 def stage_table(result: dict[str, Any]) -> str:
-    """Median / min / max per stage of one scale."""
+    """Median / min / max per stage of one scale (stage ranges that never ran are left out)."""
     summary, ratios = result["summary_ms"], result["input"]["pose_correspondences"]["inlier_ratios"]
     count = result["input"]["pose_correspondences"]["count"]
     labels = dict(STAGE_LABELS)
     for key, ratio in ratios.items():
         labels[key] = f"pose: RANSAC P3P, {count} synthetic correspondences, {ratio:.0%} inliers"
     pose_rows = [key for key in ratios if key != "pose"]
-    keys = ("image_encoder", "point_encoder", "pyramid", "coarse", "fine", "formulation", "ground_truth",
-            "pose", "other", "total", *pose_rows, "pose_model")
-    rows = [[labels[k], *(_fmt(summary[k][stat]) for stat in ("median", "min", "max"))] for k in keys]
+    order = [
+        "dmm.encode.image", "dmm.encode.points", "pyramid", "dmm.coarse", "dmm.fine", "formulation",
+        *(name for name in STEP_STAGES if name not in {"dmm.encode.image", "dmm.encode.points", "dmm.coarse",
+                                                        "dmm.fine", *TOTAL_EXCLUDES}),
+        *sorted(name for name in summary if name.startswith(STAGE_PREFIX) and name not in STEP_STAGES),
+        "other", "pose", "total", *pose_rows, *TOTAL_EXCLUDES, "step",
+    ]
+    keys = [k for k in order if k in summary and not (k.startswith(STAGE_PREFIX) and summary[k]["max"] == 0)]
+    rows = [[labels.get(k, f"`{k}`"), *(_fmt(summary[k][stat]) for stat in ("median", "min", "max"))] for k in keys]
     return markdown_table(["stage", "median ms", "min ms", "max ms"], rows)
 
 
@@ -814,6 +778,10 @@ def write_report(payload: dict[str, Any], out: Path) -> str:
         "ray-cast room at 480x640, intrinsics 585/320/240, cloud sampled on its surfaces).",
         "- every number is the median of the runs after 1 warm-up (count per section); latency.json has "
         "every run.",
+        "- stages: the CPU time of the model's own `dmm.*` profiler ranges in one `model_step(batch, \"test\")` "
+        "under `torch.profiler` (which adds a few percent); the pair carries GT, so coarse and fine include "
+        "their ground truth. Rows marked 'timed alone' are separate calls on the step's own inputs and are "
+        "not in the total.",
         "- pose: RANSAC P3P (at most 50000 iterations; OpenCV stops once 99% confident, so its time depends "
         "on the inlier ratio) on synthetic correspondences of a realistic count; the first ratio is in the "
         "total.",
@@ -835,7 +803,7 @@ def write_report(payload: dict[str, Any], out: Path) -> str:
         if counts["model_correspondences"] == 0:
             lines += [
                 "The random-weight model gives no correspondence (fine mutual top-k needs cosine >= 0.75), "
-                "so the last row is the solver's early exit, and the coarse stage falls back to its best "
+                "so `dmm.pose` is the solver's early exit, and the coarse stage falls back to its best "
                 f"{counts['patch_pairs']} pairs.",
                 "",
             ]
@@ -857,8 +825,8 @@ def write_report(payload: dict[str, Any], out: Path) -> str:
                 for name, value in result["formulations"].items()
             ]
             lines += [
-                "Fine formulations alone on this scale's captured patch-pair scores (the same input for "
-                "each):",
+                "Fine formulations alone on this scale's patch-pair scores (the fine stage's assignment "
+                "of the last run; the same input for each):",
                 "",
                 markdown_table(["formulation", "iterations", "median ms", "min ms", "max ms"], rows),
                 "",
@@ -893,14 +861,16 @@ def scaling_report(scaling: dict[str, Any], check: dict[str, Any] | None = None)
         f"The cloud grows at a fixed density, {scaling['room_points']:,} points per room, by adding rooms "
         "the camera does not see: the image, patch size and patch points stay fixed and the nodes grow with "
         "the points. With `pairs_per_node` every usable node is paired with its `coarse.topk` most similar "
-        "patches, so the candidate patch pairs grow with the nodes; the model's own rule (mutual top-k, "
-        "`model sel.`) caps them near 3 per image patch. Times in ms"
+        "patches (a second coarse stage with the model's weights), so the candidate patch pairs grow with "
+        "the nodes; the model's own rule (mutual top-k, `model sel.`) caps them near 3 per image patch. "
+        "Times in ms, from the `dmm.*` profiler ranges of one `model_step` per run; the formulation is "
+        "timed alone on that step's scores"
         + (f"; the {', '.join(names)} formulation with {scaling['sinkhorn_iterations']} Sinkhorn iterations "
            "(cost is linear in them; the model uses 100)." if names else "."),
         "",
     ]
     headers = [
-        "points", "nodes", "pairs", "point encoder", "coarse", "fine", "of which formulation", "ground truth",
+        "points", "nodes", "pairs", "point encoder", "coarse", "fine", "formulation alone",
         *[f"{name} formulation" for name in names],
         *(["pairs (model sel.)", "fine (model sel.)"] if has_model else []),
     ]
@@ -911,10 +881,10 @@ def scaling_report(scaling: dict[str, Any], check: dict[str, Any] | None = None)
         model_sel = row.get("model_selection")
         rows.append([
             f"{row['points']:,}", str(fixed["counts"]["nodes"]), str(fixed["counts"]["patch_pairs"]),
-            _fmt(row["point_encoder"]["summary_ms"]["point_encoder"]["median"]), _fmt(s["coarse"]["median"]),
-            _fmt(s["fine"]["median"]), _fmt(s["formulation"]["median"]), _fmt(s["ground_truth"]["median"]),
+            _fmt(row["point_encoder"]["summary_ms"]["point_encoder"]["median"]), _fmt(s["dmm.coarse"]["median"]),
+            _fmt(s["dmm.fine"]["median"]), _fmt(s["formulation"]["median"]),
             *[_fmt(fixed["formulations"][name]["median"]) for name in names],
-            *([str(model_sel["counts"]["patch_pairs"]), _fmt(model_sel["summary_ms"]["fine"]["median"])]
+            *([str(model_sel["counts"]["patch_pairs"]), _fmt(model_sel["summary_ms"]["dmm.fine"]["median"])]
               if model_sel else []),
         ])
     fixed_slopes = slopes["pairs_per_node"]
@@ -922,7 +892,7 @@ def scaling_report(scaling: dict[str, Any], check: dict[str, Any] | None = None)
     rows.append([
         "**log-log slope**", f"{slopes['nodes']:.2f}", f"{fixed_slopes['patch_pairs']:.2f}",
         f"{slopes['point_encoder']:.2f}",
-        *[f"{fixed_slopes[k]:.2f}" for k in ("coarse", "fine", "formulation", "ground_truth")],
+        *[f"{fixed_slopes[k]:.2f}" for k in ("coarse", "fine", "formulation")],
         *[f"{fixed_slopes[f'formulation_{name}']:.2f}" for name in names],
         *([f"{model_slopes['patch_pairs']:.2f}", f"{model_slopes['fine']:.2f}"] if model_slopes else []),
     ])
@@ -940,7 +910,7 @@ def scaling_report(scaling: dict[str, Any], check: dict[str, Any] | None = None)
         env = " ".join(f"`{key}={value}`" for key, value in check["env"].items())
         table = [
             [f"{row['points']:,}", str(row["pairs_per_node"]["counts"]["patch_pairs"]),
-             *(_fmt(row["pairs_per_node"]["summary_ms"][key]["median"]) for key in ("fine", "formulation"))]
+             *(_fmt(row["pairs_per_node"]["summary_ms"][key]["median"]) for key in ("dmm.fine", "formulation"))]
             for row in check["rows"]
         ]
         table.append(["**log-log slope**", f"{check_slopes['patch_pairs']:.2f}",
@@ -950,7 +920,7 @@ def scaling_report(scaling: dict[str, Any], check: dict[str, Any] | None = None)
             "32 MiB from its heap and reuses them, instead of a fresh mmap (page faults, zeroed pages) at "
             "every call. The fine stage's temporaries pass 32 MiB between the smallest and the largest size:",
             "",
-            markdown_table(["points", "pairs", "fine", "of which formulation"], table),
+            markdown_table(["points", "pairs", "fine", "formulation alone"], table),
             "",
             f"Fine-stage slope with the heap allocator: {check_gate:.2f} "
             f"({'PASS' if check_passed else 'FAIL'} against {SLOPE_TARGET}).",

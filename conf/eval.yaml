@@ -3,6 +3,7 @@ defaults:
   # _self_ first: the groups below, and last `experiment` / `ablation`, override this file's keys
   - _self_
   - paths: default
+  - protocol: matr
   - scale: cpu
   - data: synthetic
   - model: oracle
@@ -20,7 +21,7 @@ ckpt_path: null
 split: test
 # replace the fine stage by a random point of the patch per pixel: chance on this model's coarse stage
 fine_chance: false
-test_ransac_iterations: 50000
+test_ransac_iterations: ${protocol.ransac_iterations}
 
 hydra:
   run:

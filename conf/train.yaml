@@ -4,6 +4,7 @@ defaults:
   # _self_ first: the groups below, and last `experiment` / `ablation`, override this file's keys
   - _self_
   - paths: default
+  - protocol: matr
   - scale: cpu
   - data: synthetic
   - model: oracle
@@ -20,7 +21,7 @@ seed: 0
 ckpt_path: null
 test_after_fit: true
 # RANSAC iterations of the final test (the protocol's 50000)
-test_ransac_iterations: 50000
+test_ransac_iterations: ${protocol.ransac_iterations}
 
 hydra:
   run:

@@ -5,7 +5,11 @@ import dmm_align.data.rgbdv2  # noqa: F401
 import dmm_align.data.sevenscenes_official  # noqa: F401
 import dmm_align.models.identity  # noqa: F401
 import dmm_align.models.image.resnet_fpn  # noqa: F401
-import dmm_align.models.matching.matchers  # noqa: F401
+import dmm_align.models.loop  # noqa: F401
+import dmm_align.models.matching.coarse  # noqa: F401
+import dmm_align.models.matching.extraction  # noqa: F401
+import dmm_align.models.matching.fine  # noqa: F401
+import dmm_align.models.matching.formulations  # noqa: F401
 import dmm_align.models.oracle  # noqa: F401
 import dmm_align.models.point.kpconv_fpn  # noqa: F401
 import dmm_align.models.pose_solvers  # noqa: F401

@@ -50,7 +50,10 @@ class DataSchema:
     test_root: str | None = None
     cache_dir: str = "${paths.cache_dir}"
     splits: Any = None
-    pairs: PairsSchema = field(default_factory=PairsSchema)
+    # the pair construction's depth cut-off and overlap distance are the protocol's
+    pairs: PairsSchema = field(
+        default_factory=lambda: PairsSchema(max_depth="${protocol.max_depth_m}", overlap_distance="${protocol.patch_3d_m}")
+    )
     pose_tolerance: float = 1e-3
     on_bad_frame: str = "error"
     image_height: int = "${scale.image_height}"  # type: ignore[assignment]
@@ -118,6 +121,21 @@ class TrainerSchema:
 
 
 @dataclass
+class ProtocolSchema:
+    """The evaluation protocol's constants, shared by metrics, ground truth, data and pose solver."""
+
+    name: str = MISSING
+    inlier_m: float = MISSING
+    fmr_ratio: float = MISSING
+    rmse_m: float = MISSING
+    patch_3d_m: float = MISSING
+    patch_2d_px: float = MISSING
+    max_depth_m: float = MISSING
+    ransac_px: float = MISSING
+    ransac_iterations: int = MISSING
+
+
+@dataclass
 class PathsSchema:
     root_dir: str = MISSING
     shared_dir: str = MISSING
@@ -127,7 +145,13 @@ class PathsSchema:
     run_dir: str = MISSING
 
 
-_SCHEMAS = {"data": DataSchema, "scale": ScaleSchema, "trainer": TrainerSchema, "paths": PathsSchema}
+_SCHEMAS = {
+    "data": DataSchema,
+    "scale": ScaleSchema,
+    "trainer": TrainerSchema,
+    "paths": PathsSchema,
+    "protocol": ProtocolSchema,
+}
 
 
 def register_schemas() -> None:

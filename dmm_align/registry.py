@@ -62,10 +62,14 @@ AXES: dict[str, Registry] = {
     for axis in (
         "image_backbone",
         "point_backbone",
-        "matching",
+        "coarse",
+        "fine",
+        "formulation",
+        "extraction",
         "refinement",
         "hinge",
-        "distillation",
+        "geometry",
+        "teacher",
         "pose_solver",
         "dataset",
     )

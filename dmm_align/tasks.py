@@ -19,10 +19,10 @@ import torch
 from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 
+from dmm_align.checkpoints import CONFIG_KEY, checkpoint_version, migrate_config, migrate_state_dict, read_checkpoint
 from dmm_align.metrics.callback import RegistrationMetricsCallback
 from dmm_align.metrics.report import write_metrics_json
-from dmm_align.models.matching.matchers import use_random_fine_stage
-from dmm_align.models.module import CONFIG_KEY, RegistrationModule
+from dmm_align.models.module import RegistrationModule
 
 __all__ = ["train", "evaluate", "build_model", "load_model_from_checkpoint"]
 
@@ -58,19 +58,48 @@ def build_model(cfg: DictConfig) -> RegistrationModule:
     return model
 
 
-def load_model_from_checkpoint(path: str | Path) -> RegistrationModule:
-    """Rebuilds a model from a checkpoint alone: its stored config, then its weights."""
+FINE_CHANCE_FORMULATION = "dmm_align.models.matching.formulations.RandomAssignment"
+
+
+def load_model_from_checkpoint(path: str | Path, fine_chance_seed: int | None = None) -> RegistrationModule:
+    """Rebuilds a model from a checkpoint alone: its stored config (migrated to the current layout), then
+    its weights. The file is read with :func:`dmm_align.checkpoints.read_checkpoint` (no code runs).
+
+    Args:
+        path: the checkpoint.
+        fine_chance_seed: when set, the model is built with the fine formulation replaced by a random point
+            of the patch per pixel (``RandomAssignment`` with this seed) and loads every weight but the
+            formulation's: chance on this checkpoint's own coarse stage.
+    """
     path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: checkpoint not found")
-    checkpoint = torch.load(path, map_location="cpu", weights_only=False)
+    checkpoint = read_checkpoint(path)
     if CONFIG_KEY not in checkpoint:
         raise KeyError(f"{path}: checkpoint carries no dmm-align config (key {CONFIG_KEY!r}); was it written by dmm-align?")
-    stored = OmegaConf.create(checkpoint[CONFIG_KEY])
-    model = instantiate(stored.model, _convert_="partial")
-    _load_weights(model, checkpoint["state_dict"], path)
-    model.run_config = checkpoint[CONFIG_KEY]
+    if "state_dict" not in checkpoint:
+        raise KeyError(f"{path}: checkpoint carries no weights (key 'state_dict')")
+    version = checkpoint_version(checkpoint)
+    config = migrate_config(checkpoint[CONFIG_KEY], version)
+    state_dict = migrate_state_dict(checkpoint["state_dict"], version)
+    if fine_chance_seed is not None:
+        config, state_dict = _with_fine_chance(config, state_dict, fine_chance_seed, path)
+    model = instantiate(OmegaConf.create(config).model, _convert_="partial")
+    _load_weights(model, state_dict, path)
+    model.run_config = config
     return model
+
+
+def _with_fine_chance(
+    config: dict[str, Any], state_dict: dict[str, torch.Tensor], seed: int, path: Path
+) -> tuple[dict[str, Any], dict[str, torch.Tensor]]:
+    """The config with a random fine formulation, and the weights without the learned formulation's."""
+    fine = config["model"].get("fine") or {}
+    if "formulation" not in fine:
+        raise TypeError(f"{path}: fine_chance needs a model with a fine stage (model.fine.formulation)")
+    config = {**config, "model": {**config["model"], "fine": {
+        **fine, "formulation": {"_target_": FINE_CHANCE_FORMULATION, "seed": seed},
+    }}}
+    kept = {key: value for key, value in state_dict.items() if not key.startswith("fine.formulation.")}
+    return config, kept
 
 
 def _load_weights(model: RegistrationModule, state_dict: dict[str, torch.Tensor], path: Path) -> None:
@@ -122,8 +151,10 @@ def _finish_loggers(loggers: list[Any]) -> None:
 
 
 def _set_test_iterations(model: RegistrationModule, iterations: int | None) -> None:
-    if iterations is not None and hasattr(model.pose_solver, "iterations"):
-        model.pose_solver.iterations = int(iterations)
+    """Gives the model a pose solver with the protocol's test iterations (a new solver, not an edited one)."""
+    with_iterations = getattr(model.pose_solver, "with_iterations", None)
+    if iterations is not None and with_iterations is not None:
+        model.pose_solver = with_iterations(int(iterations))
 
 
 def train(cfg: DictConfig) -> dict[str, Any]:
@@ -168,16 +199,20 @@ def train(cfg: DictConfig) -> dict[str, Any]:
 def evaluate(cfg: DictConfig) -> dict[str, Any]:
     """Tests a preset or a checkpoint on ``cfg.split``: metrics.json (test) or metrics_val.json (val) in the run folder.
 
-    ``fine_chance: true`` replaces the fine stage by a random point of the patch per pixel
-    (:func:`use_random_fine_stage`): chance on the model's own coarse stage.
+    ``fine_chance: true`` builds the model with its fine formulation replaced by a random point of the
+    patch per pixel (:func:`load_model_from_checkpoint`): chance on the model's own coarse stage.
     """
     L.seed_everything(cfg.seed, workers=True)
     run_dir = _run_dir(cfg)
     _save_config(cfg, run_dir)
     datamodule = instantiate(cfg.data, _convert_="partial")
-    model = load_model_from_checkpoint(cfg.ckpt_path) if cfg.get("ckpt_path") else build_model(cfg)
-    if cfg.get("fine_chance"):
-        use_random_fine_stage(model.matching, cfg.seed)
+    fine_chance_seed = int(cfg.seed) if cfg.get("fine_chance") else None
+    if cfg.get("ckpt_path"):
+        model = load_model_from_checkpoint(cfg.ckpt_path, fine_chance_seed)
+    elif fine_chance_seed is not None:
+        raise ValueError("fine_chance=true evaluates a trained checkpoint: set ckpt_path")
+    else:
+        model = build_model(cfg)
     _set_test_iterations(model, cfg.get("test_ransac_iterations"))
     callbacks = _callbacks(cfg, training=False)
     metrics = _metrics_callback(callbacks)

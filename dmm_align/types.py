@@ -7,10 +7,15 @@ Pixel coordinates in :class:`Correspondences` are always (x=col, y=row) in the *
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
-from typing import Any
+from typing import TYPE_CHECKING
 
 import torch
 from torch import Tensor
+
+if TYPE_CHECKING:
+    from dmm_align.models.loop import LoopRound
+    from dmm_align.models.matching.coarse import CoarseMatches
+    from dmm_align.models.matching.fine import LocalAssignment
 
 __all__ = [
     "PairBatch",
@@ -18,7 +23,6 @@ __all__ = [
     "PatchPairs",
     "PoseEstimate",
     "GeometricState",
-    "MatchingOutput",
     "StepOutput",
 ]
 
@@ -27,26 +31,30 @@ __all__ = [
 class PairBatch:
     """A batch of image / point-cloud pairs.
 
+    Ground truth is optional: a batch for inference (a user's image and cloud) has neither query depth nor
+    GT pose, and every stage runs without them; training and the metrics need both.
+
     Attributes:
         image: (B, C, h, w) network input at the network's resolution (grayscale or RGB, normalized).
-        depth: (B, H, W) query depth in metres at the original resolution, 0 = invalid.
+        depth: (B, H, W) query depth in metres at the original resolution, 0 = invalid; None without GT.
         intrinsics: (B, 3, 3) camera matrices at the original resolution.
         image_scale: (B, 2) network size / original size as (sx, sy); network pixel = original * scale.
         points: (sum_b N_b, 3) packed clouds, each in its own cloud frame.
         lengths: (B,) number of points per sample.
-        cloud_to_image: (B, 4, 4) ground-truth transform from the cloud frame to the query camera.
+        cloud_to_image: (B, 4, 4) ground-truth transform from the cloud frame to the query camera; None
+            without GT.
         scene: scene name per sample.
         pair_id: unique id per sample.
-        overlap: (B,) overlap of the pair as the pair construction measured it.
+        overlap: (B,) overlap of the pair as the pair construction measured it (NaN where unknown).
     """
 
     image: Tensor
-    depth: Tensor
+    depth: Tensor | None
     intrinsics: Tensor
     image_scale: Tensor
     points: Tensor
     lengths: Tensor
-    cloud_to_image: Tensor
+    cloud_to_image: Tensor | None
     scene: list[str]
     pair_id: list[str]
     overlap: Tensor
@@ -54,6 +62,26 @@ class PairBatch:
     @property
     def batch_size(self) -> int:
         return int(self.lengths.shape[0])
+
+    @property
+    def has_ground_truth(self) -> bool:
+        """Whether the batch carries query depth and GT poses (training, metrics)."""
+        return self.depth is not None and self.cloud_to_image is not None
+
+    @property
+    def original_size(self) -> tuple[int, int]:
+        """(H, W) of the original images, from the network size and ``image_scale``."""
+        height, width = self.image.shape[-2:]
+        return round(height / float(self.image_scale[0, 1])), round(width / float(self.image_scale[0, 0]))
+
+    @property
+    def point_batch_index(self) -> Tensor:
+        """(sum N_b,) sample of each packed point."""
+        return torch.repeat_interleave(torch.arange(self.batch_size, device=self.lengths.device), self.lengths)
+
+    def without_ground_truth(self) -> PairBatch:
+        """The same pairs as inference sees them: no query depth, no GT pose."""
+        return replace(self, depth=None, cloud_to_image=None)
 
     @property
     def point_offsets(self) -> Tensor:
@@ -68,7 +96,7 @@ class PairBatch:
 
     def to(self, device: torch.device | str) -> PairBatch:
         tensors = {
-            name: getattr(self, name).to(device)
+            name: None if getattr(self, name) is None else getattr(self, name).to(device)
             for name in ("image", "depth", "intrinsics", "image_scale", "points", "lengths", "cloud_to_image", "overlap")
         }
         return replace(self, **tensors)
@@ -168,17 +196,26 @@ class PoseEstimate:
 
 @dataclass(frozen=True)
 class GeometricState:
-    """Geometry induced by a pose: what the loop feeds back to matching and features.
+    """Geometry induced by a pose: what the loop feeds back to matching (refinement) and features (teacher).
+
+    Per image it holds the z-buffer of the projected cloud; per candidate entry (i, j) of the local
+    assignment (pixel i, its k candidate points j) the cues that say whether the match agrees with the
+    pose. Differentiable in the pose where the geometry is (projections, residuals, depths); the z-buffer and
+    the visibility test are not.
 
     Attributes:
         transform: (B, 4, 4) the pose it was computed from.
-        depth: (B, H, W) z-buffer depth of the projected cloud, 0 where no point lands.
+        depth: (B, H, W) z-buffer depth of the projected cloud at the original resolution, 0 where no point
+            lands.
         visibility: (B, H, W) bool, a projected point lands there.
-        residual: (K,) per-correspondence reprojection residual in pixels.
-        point_depth: (K,) depth of each correspondence's 3D point in the camera.
-        front_gap: (K,) point depth minus the z-buffer depth at the correspondence's pixel: ~0 on the front
-            surface, > 0 behind it (occluded), < 0 in front (the point lands elsewhere); 0 where no point
-            lands on that pixel or it lies outside the image.
+        residual: (P, m, k) reprojection residual |pi(K T x_j) - u_i| in pixels of each candidate.
+        point_depth: (P, m, k) camera depth of each candidate point under the pose.
+        front_gap: (P, m, k) candidate depth minus the z-buffer depth at its pixel u_i: ~0 on the front
+            surface, > 0 behind it (occluded), < 0 in front of it; 0 where no point lands on u_i or u_i
+            lies outside the image.
+        visible: (P, m, k) bool, the candidate point is in front of the camera, projects inside the image
+            and lies on the front surface at its own projection (within the geometry's tolerance).
+        confidence: (P, m) each pixel's assignment mass off the dustbin, 1 - dustbin.
     """
 
     transform: Tensor
@@ -187,46 +224,40 @@ class GeometricState:
     residual: Tensor
     point_depth: Tensor
     front_gap: Tensor
-
-
-@dataclass(frozen=True)
-class MatchingOutput:
-    """What a matcher returns for a batch.
-
-    Attributes:
-        correspondences: weighted correspondences for the pose solver.
-        patch_pairs: predicted coarse patch pairs, None for matchers without patches (PIR is then null).
-        losses: named, unweighted loss terms.
-        fine: the fine-level matching state (per pixel its top-k candidates, soft weights, dustbin mass,
-            GT local assignment and features; :class:`dmm_align.models.matching.matchers.FineMatches`),
-            None for matchers without a fine level.
-        diagnostics: named scalars to log beside the losses (not optimized), e.g. the fine stage's top-1
-            accuracy against the GT assignment and its chance level.
-    """
-
-    correspondences: Correspondences
-    patch_pairs: PatchPairs | None = None
-    losses: dict[str, Tensor] = field(default_factory=dict)
-    fine: Any = None
-    diagnostics: dict[str, Tensor] = field(default_factory=dict)
+    visible: Tensor
+    confidence: Tensor
 
 
 @dataclass(frozen=True)
 class StepOutput:
-    """What the LightningModule's shared step returns to callbacks.
+    """What the LightningModule's shared step returns to callbacks: every stage's typed output.
 
     Attributes:
         batch: the input batch.
-        matching: the matcher's output (correspondences, patch pairs, loss terms).
-        pose: the pose used for evaluation (PnP-RANSAC on the final correspondences at test time).
+        coarse: the coarse stage's patch pairs and loss (None for models without one).
+        assignment: the final local assignment (after the loop's refinements; None without a fine stage).
+        rounds: the loop's rounds, round 0 first (extraction, hinge, geometric state of each).
+        patch_pairs: the predicted patch pairs, ``is_inlier`` by the reference PIR definition (the final
+            assignment's; None without patches).
+        pose: the evaluated pose: PnP-RANSAC on the final correspondences; None in training.
         loss: the weighted total loss (None when nothing is trainable).
         loss_terms: the unweighted named terms behind ``loss``.
+        diagnostics: named scalars to log beside the losses (not optimized).
         extra_poses: further poses to report (e.g. the hinge's differentiable pose), by source name.
     """
 
     batch: PairBatch
-    matching: MatchingOutput
-    pose: PoseEstimate
+    coarse: CoarseMatches | None
+    assignment: LocalAssignment | None
+    rounds: tuple[LoopRound, ...]
+    patch_pairs: PatchPairs | None = None
+    pose: PoseEstimate | None = None
     loss: Tensor | None = None
     loss_terms: dict[str, Tensor] = field(default_factory=dict)
+    diagnostics: dict[str, Tensor] = field(default_factory=dict)
     extra_poses: dict[str, PoseEstimate] = field(default_factory=dict)
+
+    @property
+    def correspondences(self) -> Correspondences:
+        """The correspondences the evaluated pose is solved from: the last round's, after the hinge."""
+        return self.rounds[-1].hinge.correspondences

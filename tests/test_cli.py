@@ -28,7 +28,8 @@ def test_top_level_help(capsys: pytest.CaptureFixture[str]) -> None:
 def test_train_help_lists_config_groups() -> None:
     result = subprocess.run([*CLI, "train", "--help"], capture_output=True, text=True, cwd=REPO_ROOT, timeout=120)
     assert result.returncode == 0, result.stderr
-    for group in ("data:", "model:", "scale:", "trainer:", "logger:", "model/matching:"):
+    for group in ("data:", "model:", "scale:", "trainer:", "logger:", "protocol:", "model/formulation:",
+                  "model/extraction:", "model/coarse:", "model/fine:", "model/teacher:"):
         assert group in result.stdout
     assert "dmm-align train" in result.stdout
 
@@ -46,9 +47,13 @@ def test_eval_rejects_an_unknown_option() -> None:
 
 
 def test_components_command(capsys: pytest.CaptureFixture[str]) -> None:
-    assert main(["components", "matching"]) == 0
+    assert main(["components", "formulation"]) == 0
     out = capsys.readouterr().out
-    for option in ("oracle", "random", "mutual_topk", "strict_ds", "partial_ds", "partial_ds_dustbin"):
+    for option in ("random", "mutual_topk", "strict_ds", "partial_ds", "partial_ds_dustbin"):
+        assert option in out
+    assert main(["components", "extraction"]) == 0
+    out = capsys.readouterr().out
+    for option in ("best_per_row", "oracle", "random"):
         assert option in out
 
 

@@ -12,7 +12,7 @@ from dmm_align.geometry import (
     backproject,
     compose,
     depth_to_points,
-    geometric_state_from_pose,
+    geometric_state,
     inverse_transform,
     make_transform,
     pixel_grid,
@@ -27,8 +27,8 @@ from dmm_align.geometry import (
     translation_error,
     weighted_procrustes,
     zbuffer,
+    zbuffer_batch,
 )
-from dmm_align.types import Correspondences
 
 DTYPES = [torch.float32, torch.float64]
 
@@ -289,44 +289,189 @@ class TestProcrustes:
 
 # --------------------------------------------------------------------------------------- geometric state
 
+SMALL_K = [[10.0, 0.0, 4.0], [0.0, 10.0, 3.0], [0.0, 0.0, 1.0]]  # a 6 x 8 image, principal point (4, 3)
 
-def _scene(dtype: torch.dtype, noise: float = 0.0):
-    """Two samples: a cloud seen by a camera, GT correspondences = projections of cloud points."""
-    K = torch.tensor([[40.0, 0.0, 15.5], [0.0, 40.0, 11.5], [0.0, 0.0, 1.0]], dtype=dtype).expand(2, 3, 3)
-    transforms = random_transforms(2, dtype, seed=13)
-    clouds, pixels, points, index = [], [], [], []
-    for b in range(2):
-        cam = points_in_front(25, dtype, seed=20 + b) * torch.tensor([0.3, 0.3, 1.0], dtype=dtype)
-        cloud = apply_transform(cam, inverse_transform(transforms[b]))
-        pix, _ = project(cam, K[b])
-        clouds.append(cloud)
-        pixels.append(pix[:6])
-        points.append(cloud[:6])
-        index.append(torch.full((6,), b, dtype=torch.long))
-    pixels_t = torch.cat(pixels)
-    if noise:
-        jitter = torch.randn(pixels_t.shape, generator=gen(14), dtype=torch.float64).to(dtype)
-        pixels_t = pixels_t + noise * jitter
-    corr = Correspondences(pixels_t, torch.cat(points), torch.ones(12, dtype=dtype), torch.cat(index))
-    lengths = torch.tensor([25, 25])
-    return transforms, torch.cat(clouds), lengths, K, corr
+
+def _on_ray(x: float, y: float, z: float, dtype: torch.dtype) -> torch.Tensor:
+    """(3,) the camera-frame point at depth z that projects to pixel (x, y) under SMALL_K."""
+    K = torch.tensor(SMALL_K, dtype=dtype)
+    return backproject(torch.tensor([[x, y]], dtype=dtype), torch.tensor([z], dtype=dtype), K)[0]
 
 
 @pytest.mark.parametrize("dtype", DTYPES)
-def test_geometric_state_gt_residual_zero(dtype):
-    transforms, clouds, lengths, K, corr = _scene(dtype)
-    state = geometric_state_from_pose(transforms, clouds, lengths, K, (24, 32), corr)
-    assert state.depth.shape == (2, 24, 32) and state.visibility.shape == (2, 24, 32)
-    assert state.visibility.dtype == torch.bool and torch.equal(state.visibility, state.depth > 0)
-    assert state.residual.shape == state.point_depth.shape == state.front_gap.shape == (12,)
+def test_zbuffer_batch_matches_per_sample(dtype):
+    K = torch.tensor(SMALL_K, dtype=dtype).repeat(3, 1, 1)
+    K[1] = torch.tensor([[8.0, 0.0, 3.5], [0.0, 9.0, 2.5], [0.0, 0.0, 1.0]], dtype=dtype)
+    scale = torch.tensor([0.5, 0.4, 1.0], dtype=dtype)
+    behind = torch.tensor([[0.0, 0.0, -1.0]], dtype=dtype)
+    first = torch.cat([points_in_front(40, dtype, seed=40) * scale, behind])
+    second = points_in_front(40, dtype, seed=41) * scale
+    # Pixel (x=2, y=1) in both samples: 0.9 m in the first, 0.8 m and 0.5 m in the second (the random
+    # points lie at z >= 1 m, so these are the nearest there).
+    first = torch.cat([first, _on_ray(2.0, 1.0, 0.9, dtype)[None]])
+    rays = torch.tensor([[2.0, 1.0], [2.0, 1.0]], dtype=dtype)
+    second = torch.cat([second, backproject(rays, torch.tensor([0.8, 0.5], dtype=dtype), K[1])])
+    points = torch.cat([first, second])
+    index = torch.cat([torch.zeros(len(first), dtype=torch.long), torch.ones(len(second), dtype=torch.long)])
+    order = torch.randperm(len(points), generator=gen(42))  # packing order does not matter
+    depth = zbuffer_batch(points[order].requires_grad_(), index[order], K, 3, 6, 8)
+    assert depth.shape == (3, 6, 8) and depth.dtype == dtype and not depth.requires_grad
+    assert torch.equal(depth[0], zbuffer(first, K[0], 6, 8))
+    assert torch.equal(depth[1], zbuffer(second, K[1], 6, 8))
+    assert torch.equal(depth[2], torch.zeros(6, 8, dtype=dtype))  # the third sample has no points
+    assert float(depth[0, 1, 2]) == pytest.approx(0.9)
+    assert float(depth[1, 1, 2]) == pytest.approx(0.5)
+    assert int((depth[0] > 0).sum()) > 5 and int((depth[1] > 0).sum()) > 5
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_geometric_state_depth_order_and_visibility(dtype):
+    """A wall at z = 2 m in front of a point at 3 m on the same ray, seen under a non-trivial pose."""
+    wall = [_on_ray(float(x), float(y), 2.0, dtype) for y in range(2, 5) for x in range(2, 6)]
+    hidden = _on_ray(4.0, 3.0, 3.0, dtype)  # behind the wall pixel (4, 3)
+    slightly = _on_ray(5.0, 4.0, 2.04, dtype)  # 4 cm behind the wall pixel (5, 4): within the tolerance
+    too_far = _on_ray(5.0, 4.0, 2.06, dtype)  # 6 cm behind it: occluded
+    behind_camera = torch.tensor([0.0, 0.0, -1.0], dtype=dtype)
+    outside = _on_ray(20.0, 3.0, 2.0, dtype)
+    corner = _on_ray(0.0, 0.0, 2.0, dtype)  # pixel (0, 0): where a clamped, unmasked look-up reads
+    off_cloud = _on_ray(7.0, 0.0, 5.0, dtype)  # not in the cloud; no cloud point lands on pixel (7, 0)
+    cloud_cam = torch.stack([*wall, hidden, slightly, too_far, behind_camera, outside, corner])
+    transform = random_transforms(1, dtype, seed=43)
+    cloud = apply_transform(cloud_cam, inverse_transform(transform[0]))
+    on_wall, wall_22 = wall[6], wall[0]  # pixels (4, 3) and (2, 2)
+    rows = [
+        ((4.0, 3.0), [on_wall, hidden]),
+        ((2.0, 2.0), [outside, behind_camera]),
+        ((-3.0, 1.0), [hidden, wall_22]),  # u_i outside the image
+        ((5.0, 4.0), [slightly, too_far]),
+        ((7.0, 0.0), [off_cloud, on_wall]),  # u_i on a pixel no point lands on
+    ]
+    candidates_cam = torch.stack([torch.stack(points) for _, points in rows])[None]
+    candidates = apply_transform(candidates_cam.reshape(1, -1, 3), inverse_transform(transform))
+    candidates = candidates.reshape(1, 5, 2, 3)
+    pixels = torch.tensor([[pixel for pixel, _ in rows]], dtype=dtype)
+    K = torch.tensor(SMALL_K, dtype=dtype)[None]
+    lengths, pair_batch = torch.tensor([len(cloud)]), torch.zeros(1, dtype=torch.long)
+    dustbin = torch.zeros(1, 5, dtype=dtype)
+    state = geometric_state(transform, cloud, lengths, K, (6, 8), candidates, pixels, pair_batch, dustbin)
+    expected_depth = torch.zeros(1, 6, 8, dtype=dtype)
+    expected_depth[0, 2:5, 2:6] = 2.0  # the wall hides every point behind it
+    expected_depth[0, 0, 0] = 2.0
+    torch.testing.assert_close(state.depth, expected_depth, **tol(dtype))
+    assert torch.equal(state.visibility, expected_depth > 0)
+    assert state.residual.shape == state.point_depth.shape == state.front_gap.shape == (1, 5, 2)
+    assert state.visible.shape == (1, 5, 2) and state.visible.dtype == torch.bool
+    expected_point_depth = torch.tensor(
+        [[[2.0, 3.0], [2.0, -1.0], [3.0, 2.0], [2.04, 2.06], [5.0, 2.0]]], dtype=dtype
+    )
+    torch.testing.assert_close(state.point_depth, expected_point_depth, **tol(dtype))
+    expected_gap = torch.tensor(
+        [[[0.0, 1.0], [0.0, -3.0], [0.0, 0.0], [0.04, 0.06], [0.0, 0.0]]], dtype=dtype
+    )
+    torch.testing.assert_close(state.front_gap, expected_gap, **tol(dtype))
+    expected_visible = torch.tensor(
+        [[[True, False], [False, False], [False, True], [True, False], [True, True]]]
+    )
+    assert torch.equal(state.visible, expected_visible)
+    # Residuals: the pixel distance from each candidate's projection to u_i (behind the camera: any value).
+    distance = [
+        [0.0, 0.0],
+        [math.hypot(18, 1), 0.0],
+        [math.hypot(7, 2), math.hypot(5, 1)],
+        [0.0, 0.0],
+        [0.0, math.hypot(3, 3)],
+    ]
+    mask = torch.ones(1, 5, 2, dtype=torch.bool)
+    mask[0, 1, 1] = False
     atol = 1e-3 if dtype == torch.float32 else 1e-9
-    torch.testing.assert_close(state.residual, torch.zeros(12, dtype=dtype), atol=atol, rtol=0)
-    assert torch.all(state.point_depth > 0)
-    assert torch.all(state.front_gap >= -1e-5)
+    torch.testing.assert_close(
+        state.residual[mask], torch.tensor([distance], dtype=dtype)[mask], atol=atol, rtol=0
+    )
+    assert torch.isfinite(state.residual).all()
+
+
+def _pair_scene(dtype: torch.dtype, noise: float = 0.0):
+    """Two samples with their own pose and camera; P = 3 patch pairs of m = 4 rows and k = 3 candidates.
+
+    Row pixels are GT projections of cloud points; candidate 0 is that point, candidates 1 and 2 are other
+    points of the same sample. Returns the inputs of ``geometric_state`` and the camera-frame candidates.
+    """
+    K = torch.tensor([[40.0, 0.0, 15.5], [0.0, 40.0, 11.5], [0.0, 0.0, 1.0]], dtype=dtype).repeat(2, 1, 1)
+    K[1] = torch.tensor([[36.0, 0.0, 16.0], [0.0, 38.0, 11.0], [0.0, 0.0, 1.0]], dtype=dtype)
+    transforms = random_transforms(2, dtype, seed=13)
+    scale = torch.tensor([0.3, 0.3, 1.0], dtype=dtype)
+    cams = [points_in_front(40, dtype, seed=20 + b) * scale for b in range(2)]
+    clouds = [apply_transform(cam, inverse_transform(transforms[b])) for b, cam in enumerate(cams)]
+    pair_batch = torch.tensor([1, 0, 1])
+    chosen = torch.randperm(40, generator=gen(44))[: 3 * 4 * 3].reshape(3, 4, 3)  # distinct points
+    candidates = torch.stack([clouds[b][chosen[p]] for p, b in enumerate(pair_batch.tolist())])
+    candidates_cam = torch.stack([cams[b][chosen[p]] for p, b in enumerate(pair_batch.tolist())])
+    pixels = torch.stack(
+        [project(candidates_cam[p, :, 0], K[b])[0] for p, b in enumerate(pair_batch.tolist())]
+    )
+    if noise:
+        pixels = pixels + noise * torch.randn(pixels.shape, generator=gen(14), dtype=torch.float64).to(dtype)
+    dustbin = torch.rand(3, 4, generator=gen(45), dtype=torch.float64).to(dtype)
+    lengths = torch.tensor([40, 40])
+    inputs = (transforms, torch.cat(clouds), lengths, K, (24, 32), candidates, pixels, pair_batch, dustbin)
+    return inputs, candidates_cam, cams
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_geometric_state_gt_residual(dtype):
+    inputs, candidates_cam, cams = _pair_scene(dtype)
+    transforms, _, _, K, _, _, pixels, pair_batch, _ = inputs
+    state = geometric_state(*inputs)
+    assert state.depth.shape == (2, 24, 32) and torch.equal(state.visibility, state.depth > 0)
+    assert state.residual.shape == state.point_depth.shape == state.front_gap.shape == (3, 4, 3)
+    assert state.confidence.shape == (3, 4)
+    for b in range(2):
+        torch.testing.assert_close(state.depth[b], zbuffer(cams[b], K[b], 24, 32), **tol(dtype))
+    atol = 1e-3 if dtype == torch.float32 else 1e-9
+    # The correct candidate projects onto its pixel; a wrong one lies at the known pixel distance.
+    torch.testing.assert_close(state.residual[..., 0], torch.zeros(3, 4, dtype=dtype), atol=atol, rtol=0)
+    known = project(candidates_cam.reshape(3, 12, 3), K[pair_batch])[0].reshape(3, 4, 3, 2)
+    distance = torch.linalg.norm(known - pixels[:, :, None], dim=-1)
+    assert torch.all(distance[..., 1:] > 0.5)
+    torch.testing.assert_close(state.residual, distance, atol=atol, rtol=1e-4)
+    torch.testing.assert_close(state.point_depth, candidates_cam[..., 2], **tol(dtype))
+    assert torch.all(state.front_gap[..., 0] >= -1e-5)  # a pixel's z-buffer is never behind its point
     shifted = transforms.clone()
     shifted[:, 0, 3] += 0.1
-    moved = geometric_state_from_pose(shifted, clouds, lengths, K, (24, 32), corr)
-    assert torch.all(moved.residual > 0.5)
+    moved = geometric_state(shifted, *inputs[1:])
+    assert torch.all(moved.residual[..., 0] > 0.5)
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_geometric_state_pair_batch_selects_pose(dtype):
+    inputs, _, _ = _pair_scene(dtype)
+    transforms, clouds, lengths, K, size, candidates, pixels, pair_batch, dustbin = inputs
+    assert float(translation_error(transforms[0], transforms[1])) > 0.1
+    state = geometric_state(*inputs)
+    for p, b in enumerate(pair_batch.tolist()):
+        one, pair = slice(b, b + 1), slice(p, p + 1)
+        cloud, only_pair = clouds[40 * b : 40 * (b + 1)], torch.zeros(1, dtype=torch.long)
+        sample = (transforms[one], cloud, lengths[one], K[one], size)
+        alone = geometric_state(*sample, candidates[pair], pixels[pair], only_pair, dustbin[pair])
+        torch.testing.assert_close(state.depth[b : b + 1], alone.depth)
+        torch.testing.assert_close(state.residual[p : p + 1], alone.residual)
+        torch.testing.assert_close(state.point_depth[p : p + 1], alone.point_depth)
+        torch.testing.assert_close(state.front_gap[p : p + 1], alone.front_gap)
+        assert torch.equal(state.visible[p : p + 1], alone.visible)
+    swapped = geometric_state(*inputs[:7], 1 - pair_batch, dustbin)  # each pair under the other pose
+    assert torch.all(swapped.residual[..., 0] > 1.0)
+
+
+def test_geometric_state_confidence():
+    inputs, _, _ = _pair_scene(torch.float64)
+    dustbin = inputs[-1].clone().requires_grad_()
+    state = geometric_state(*inputs[:-1], dustbin)
+    assert state.confidence.shape == (3, 4)
+    torch.testing.assert_close(state.confidence, 1.0 - dustbin, atol=0, rtol=0)
+    state.confidence.sum().backward()
+    torch.testing.assert_close(dustbin.grad, -torch.ones(3, 4, dtype=torch.float64))
+    empty = geometric_state(*inputs[:-1], torch.ones(3, 4, dtype=torch.float64))
+    assert torch.equal(empty.confidence, torch.zeros(3, 4, dtype=torch.float64))
 
 
 # ---------------------------------------------------------------------------------------------- gradcheck
@@ -380,10 +525,27 @@ def test_gradcheck_weighted_procrustes():
     )
 
 
-def test_gradcheck_state_residual_wrt_transform():
-    transforms, clouds, lengths, K, corr = _scene(torch.float64, noise=0.5)
+def test_gradcheck_geometric_state_wrt_twist():
+    inputs, _, _ = _pair_scene(torch.float64, noise=0.5)  # pixel noise keeps every residual away from 0
+    transforms = inputs[0]
 
-    def residual(transform: torch.Tensor) -> torch.Tensor:
-        return geometric_state_from_pose(transform, clouds, lengths, K, (24, 32), corr).residual
+    def cues(twist: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        state = geometric_state(se3_exp(twist) @ transforms, *inputs[1:])
+        return state.residual, state.point_depth
 
-    assert torch.autograd.gradcheck(residual, (transforms.clone().requires_grad_(),))
+    twist = (1e-2 * _double(2, 6, seed=46)).requires_grad_()
+    assert all(cue.requires_grad for cue in cues(twist))  # gradcheck skips outputs without a graph
+    assert torch.autograd.gradcheck(cues, (twist,))
+
+
+def test_gradcheck_geometric_state_wrt_candidates():
+    inputs, _, _ = _pair_scene(torch.float64, noise=0.5)
+    transforms, clouds, lengths, K, size, candidates, pixels, pair_batch, dustbin = inputs
+
+    def cues(points: torch.Tensor, rows: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        state = geometric_state(transforms, clouds, lengths, K, size, points, rows, pair_batch, dustbin)
+        return state.residual, state.point_depth, state.front_gap
+
+    points, rows = candidates.clone().requires_grad_(), pixels.clone().requires_grad_()
+    assert all(cue.requires_grad for cue in cues(points, rows))  # gradcheck skips outputs without a graph
+    assert torch.autograd.gradcheck(cues, (points, rows))

@@ -13,8 +13,10 @@ from dmm_align.config import compose
 from dmm_align.geometry import apply_transform, backproject, pixel_grid, project
 from dmm_align.models.features import ImageFeatures
 from dmm_align.models.matching.coarse import CoarseMatching, overlap_circle_loss
+from dmm_align.models.features import PairFeatures
+from dmm_align.models.matching.extraction import BestPerRow, strongest_per_sample
+from dmm_align.models.matching.fine import LocalAssignment, LocalMatching, fine_diagnostics
 from dmm_align.models.matching.formulations import RandomAssignment, extract_matches
-from dmm_align.models.matching.matchers import FineMatches, fine_diagnostics, strongest_per_sample, use_random_fine_stage
 from dmm_align.models.matching.losses import correspondence_circle_loss
 from dmm_align.models.matching.patches import (
     fine_pixel_geometry,
@@ -43,11 +45,31 @@ def plane_batch(height: int, width: int, num_points: int = 3000, seed: int = 0) 
     )
 
 
-def _model(scale: str, preset: str = "matr_baseline"):
+def _model(scale: str, preset: str = "matr_baseline", *overrides: str):
     """A freshly built preset; the seed fixes its initial weights, so a test does not depend on test order."""
     torch.manual_seed(0)
-    cfg = compose("train", [f"model={preset}", f"scale={scale}", "logger=none", "paths.run_dir=/tmp/unused"])
+    cfg = compose("train", [f"model={preset}", f"scale={scale}", "logger=none", "paths.run_dir=/tmp/unused", *overrides])
     return build_model(cfg), cfg
+
+
+# untrained features: keep every row's best entry (an untrained dustbin would win every row)
+KEEP_EVERY_ROW = {
+    "matr_baseline": ["model.extraction.threshold=-1.0"],
+    "chance": ["model.extraction.threshold=0.0"],
+    "partial_ds_dustbin": ["model.extraction.threshold=0.0", "model.fine.formulation.init_alpha=-50.0"],
+}
+
+
+def _keep_every_row(preset: str) -> list[str]:
+    return KEEP_EVERY_ROW.get(preset, ["model.extraction.threshold=0.0"])
+
+
+def _stages(model, batch: PairBatch):
+    """(features, coarse matches, local assignment) of ``batch`` without gradients."""
+    with torch.no_grad():
+        feats = model.encode(batch)
+        coarse = model.coarse(batch, feats)
+        return feats, coarse, model.fine(batch, feats, coarse)
 
 
 def test_image_patches_cover_the_fine_map() -> None:
@@ -114,36 +136,30 @@ def test_forward_at_each_scale(scale: str) -> None:
     batch = plane_batch(cfg.scale.image_height, cfg.scale.image_width, num_points=4000)
     model.train()
     out = model.model_step(batch, "train")
-    fine = out.matching.fine
-    assert isinstance(fine, FineMatches)
+    fine = out.assignment
+    assert isinstance(fine, LocalAssignment)
     num_pairs, rows, cols = fine.scores.shape
     assert rows == (cfg.scale.patch_size // cfg.scale.fine_stride) ** 2 and cols == cfg.scale.patch_points
     assert fine.topk_index.shape == (num_pairs, rows, 4) and fine.dustbin.shape == (num_pairs, rows)
     assert bool((fine.gt_col < cols).any()), "a plane seen head-on must have GT fine matches"
-    assert set(out.matching.losses) == {"coarse", "fine", "fine_desc"}
+    assert set(out.loss_terms) == {"coarse", "fine", "fine_desc"}
     out.loss.backward()
-    for component in (model.image_backbone, model.point_backbone, model.matching.coarse):
+    for component in (model.image_backbone, model.point_backbone, model.coarse):
         grads = [p.grad for p in component.parameters() if p.grad is not None]
         assert grads and all(torch.isfinite(g).all() for g in grads)
 
 
 @pytest.mark.parametrize("preset", ["matr_baseline", "strict_ds", "partial_ds", "partial_ds_dustbin", "chance"])
 def test_eval_forward_gives_correspondences_in_original_pixels(preset: str) -> None:
-    model, cfg = _model("cpu", preset)
+    model, cfg = _model("cpu", preset, *_keep_every_row(preset), "protocol.ransac_iterations=1000")
     model.eval()
-    model.matching.extraction_threshold = 0.0  # untrained features: keep every row's best entry
-    if hasattr(model.matching.formulation, "threshold"):
-        model.matching.formulation.threshold = -1.0
-    if hasattr(model.matching.formulation, "alpha"):
-        model.matching.formulation.alpha.data.fill_(-50.0)  # an untrained dustbin would win every row
-    model.pose_solver.iterations = 1000
     batch = plane_batch(cfg.scale.image_height, cfg.scale.image_width)
     with torch.no_grad():
         out = model.model_step(batch, "test")
-    corr = out.matching.correspondences
+    corr = out.correspondences
     assert len(corr) > 0
     assert corr.pixels[:, 0].max() < 640 and corr.pixels[:, 1].max() < 480 and corr.pixels.min() >= 0
-    assert out.matching.patch_pairs is not None and out.matching.patch_pairs.is_inlier is not None
+    assert out.patch_pairs is not None and out.patch_pairs.is_inlier is not None
     assert out.pose.transform.shape == (1, 4, 4)
 
 
@@ -152,7 +168,7 @@ def test_ground_truth_correspondences_reproject() -> None:
     model, cfg = _model("cpu")
     model.train()
     batch = plane_batch(cfg.scale.image_height, cfg.scale.image_width, num_points=4000)
-    fine = model.model_step(batch, "train").matching.fine
+    fine = model.model_step(batch, "train").assignment
     pair, row = torch.nonzero(fine.gt_col < fine.scores.shape[-1], as_tuple=True)
     points = fine.points[pair, fine.gt_col[pair, row]]
     projected, _ = project(apply_transform(points, batch.cloud_to_image[0]), batch.intrinsics[0])
@@ -180,8 +196,8 @@ def test_fine_diagnostics_compare_top1_with_chance() -> None:
     model, _ = _model("cpu", "strict_ds")
     model.train()
     output = model.model_step(plane_batch(64, 96), "train")
-    fine = output.matching.fine
-    diagnostics = output.matching.diagnostics
+    fine = output.assignment
+    diagnostics = output.diagnostics
     assert set(diagnostics) == {"fine_gt_rows", "fine_top1", "fine_top1_chance"}
     matched = fine.gt_col < fine.col_mask.shape[1]
     assert diagnostics["fine_gt_rows"].item() == pytest.approx(matched.float().mean().item())
@@ -242,9 +258,9 @@ def test_descriptor_term_belongs_to_the_matr_baseline(preset: str, has_descripto
 
 @pytest.mark.parametrize("preset", ["strict_ds", "partial_ds", "partial_ds_dustbin"])
 def test_sinkhorn_temperature_comes_from_config(preset: str) -> None:
-    cfg = compose("train", [f"model={preset}", "model.matching.temperature=0.1", "logger=none",
+    cfg = compose("train", [f"model={preset}", "model.fine.formulation.temperature=0.1", "logger=none",
                             "paths.run_dir=/tmp/unused"])
-    assert build_model(cfg).matching.formulation.temperature == pytest.approx(0.1)
+    assert build_model(cfg).fine.formulation.temperature == pytest.approx(0.1)
 
 
 def test_strongest_per_sample_keeps_each_samples_top_weights() -> None:
@@ -258,55 +274,55 @@ def test_strongest_per_sample_keeps_each_samples_top_weights() -> None:
 
 
 def test_max_correspondences_caps_each_sample() -> None:
-    model, cfg = _model("cpu", "partial_ds_dustbin")
+    model, cfg = _model("cpu", "partial_ds_dustbin", *_keep_every_row("partial_ds_dustbin"))
     model.eval()
-    model.matching.extraction_threshold = 0.0
-    model.matching.formulation.alpha.data.fill_(-50.0)  # an untrained dustbin would win every row
     batch = plane_batch(cfg.scale.image_height, cfg.scale.image_width)
-    with torch.no_grad():
-        everything = model.matching(batch, model.image_backbone(batch.image),
-                                    model.point_backbone(batch.points, batch.lengths)).correspondences
-        model.matching.max_correspondences = 50
-        capped = model.matching(batch, model.image_backbone(batch.image),
-                                model.point_backbone(batch.points, batch.lengths)).correspondences
+    _, _, assignment = _stages(model, batch)
+    everything = BestPerRow(threshold=0.0)(assignment, batch)
+    capped = BestPerRow(threshold=0.0, max_correspondences=50)(assignment, batch)
     assert len(everything) > 50 and len(capped) == 50
     assert capped.weights.min() >= everything.weights.sort(descending=True).values[49] - 1e-6
 
 
-def _capped(model, batch, cap: int | None, rank_by_score: bool):
-    """The eval-mode correspondences of ``model`` on ``batch`` with a cap; chance's draws restart each call."""
-    model.matching.max_correspondences, model.matching.rank_by_score = cap, rank_by_score
-    if isinstance(model.matching.formulation, RandomAssignment):
-        model.matching.formulation._calls = 0
-    with torch.no_grad():
-        feats = model.image_backbone(batch.image), model.point_backbone(batch.points, batch.lengths)
-        return model.matching(batch, *feats)
-
-
 def test_rank_by_score_keeps_each_samples_highest_scores() -> None:
-    model, cfg = _model("cpu", "strict_ds")
+    model, cfg = _model("cpu", "strict_ds", "model.extraction.threshold=0.0")
     model.eval()
-    model.matching.extraction_threshold = 0.0
     batch = plane_batch(cfg.scale.image_height, cfg.scale.image_width)
-    everything = _capped(model, batch, None, False)
-    row, col, pair, weight = extract_matches(everything.fine.assignment, 0.0, model.matching.reject_dustbin_rows)
-    scores = everything.fine.scores[pair, row, col]
-    by_score = _capped(model, batch, 50, True).correspondences
-    by_weight = _capped(model, batch, 50, False).correspondences
+    _, _, assignment = _stages(model, batch)
+    row, col, pair, weight = extract_matches(assignment.plan, 0.0, model.extraction.reject_dustbin_rows)
+    scores = assignment.scores[pair, row, col]
+    by_score = BestPerRow(0.0, max_correspondences=50, rank_by_score=True)(assignment, batch)
+    by_weight = BestPerRow(0.0, max_correspondences=50, rank_by_score=False)(assignment, batch)
     assert len(weight) > 50 and len(by_score) == len(by_weight) == 50
     torch.testing.assert_close(by_score.weights.sort().values, weight[scores.topk(50).indices].sort().values)
     assert not torch.equal(by_score.weights.sort().values, by_weight.weights.sort().values)
 
 
+def test_slice_extraction_equals_the_full_plan_rule() -> None:
+    """Unrefined, the extraction from the top-k slice gives the full plan's rule (:func:`extract_matches`)."""
+    model, cfg = _model("cpu", "partial_ds_dustbin", "model.fine.formulation.init_alpha=-4.0",
+                        "model.fine.formulation.temperature=0.02")  # peaked rows: some beat the dustbin
+    model.eval()
+    batch = plane_batch(cfg.scale.image_height, cfg.scale.image_width)
+    _, _, assignment = _stages(model, batch)
+    for veto, mutual in ((True, False), (False, True), (True, True)):
+        row, col, pair, weight = extract_matches(assignment.plan, 0.0, veto, mutual)
+        corr = BestPerRow(0.0, reject_dustbin_rows=veto, mutual=mutual)(assignment, batch)
+        assert len(corr) == len(row) > 0
+        torch.testing.assert_close(corr.pixels, assignment.pixels[pair, row])
+        torch.testing.assert_close(corr.points, assignment.points[pair, col])
+        torch.testing.assert_close(corr.weights, weight)
+
+
 @pytest.mark.parametrize("preset", ["matr_baseline", "chance"])
 def test_rank_by_score_changes_nothing_for_mutual_topk_and_chance(preset: str) -> None:
-    model, cfg = _model("cpu", preset)
+    model, cfg = _model("cpu", preset, "model.extraction.threshold=0.0")
     model.eval()
-    model.matching.extraction_threshold = 0.0
     batch = plane_batch(cfg.scale.image_height, cfg.scale.image_width)
-    assert len(_capped(model, batch, None, False).correspondences) > 20
-    by_weight = _capped(model, batch, 20, False).correspondences
-    by_score = _capped(model, batch, 20, True).correspondences
+    _, _, assignment = _stages(model, batch)
+    assert len(BestPerRow(0.0)(assignment, batch)) > 20
+    by_weight = BestPerRow(0.0, max_correspondences=20)(assignment, batch)
+    by_score = BestPerRow(0.0, max_correspondences=20, rank_by_score=True)(assignment, batch)
     assert len(by_weight) == 20
     torch.testing.assert_close(by_score.pixels, by_weight.pixels)
     torch.testing.assert_close(by_score.points, by_weight.points)
@@ -314,37 +330,50 @@ def test_rank_by_score_changes_nothing_for_mutual_topk_and_chance(preset: str) -
 
 def test_train_min_overlap_filters_the_sampled_patch_pairs() -> None:
     model, cfg = _model("cpu", "partial_ds_dustbin")
-    model.train()
+    strict, _ = _model("cpu", "partial_ds_dustbin", "model.coarse.train_min_overlap=0.999")
     batch = plane_batch(cfg.scale.image_height, cfg.scale.image_width)
-    feats = model.image_backbone(batch.image), model.point_backbone(batch.points, batch.lengths)
-    every = model.matching(batch, *feats)
-    model.matching.coarse.train_min_overlap = 0.999  # no pair overlaps this much: no fine rows, finite losses
-    none = model.matching(batch, *feats)
-    assert every.fine.scores.shape[0] > 0 and none.fine.scores.shape[0] == 0
-    assert all(torch.isfinite(value) for value in none.losses.values())
+    outputs = []
+    for candidate in (model, strict):  # no pair overlaps 0.999: no fine rows, finite losses
+        candidate.train()
+        outputs.append(candidate.model_step(batch, "train"))
+    every, none = outputs
+    assert every.assignment.scores.shape[0] > 0 and none.assignment.scores.shape[0] == 0
+    assert all(torch.isfinite(value) for value in none.loss_terms.values())
+
+
+def _chance_fine(fine: LocalMatching, seed: int = 0) -> LocalMatching:
+    """The fine stage with the formulation replaced by chance, other settings as ``fine``'s."""
+    return LocalMatching(
+        RandomAssignment(seed), fine.num_candidates, fine.distance_3d, fine.distance_2d, fine.gt_mutual,
+    )
 
 
 def test_random_fine_stage_keeps_the_coarse_stage_and_picks_points_of_the_patch() -> None:
-    model, cfg = _model("cpu", "strict_ds")
+    model, cfg = _model("cpu", "strict_ds", "model.extraction.threshold=0.0")
     model.eval()
-    model.matching.extraction_threshold = 0.0  # random weights lie in (0, 1]: every row is extracted
     batch = plane_batch(cfg.scale.image_height, cfg.scale.image_width)
+    feats, coarse, learned = _stages(model, batch)
     with torch.no_grad():
-        feats = model.image_backbone(batch.image), model.point_backbone(batch.points, batch.lengths)
-        learned = model.matching(batch, *feats)
-        use_random_fine_stage(model.matching, seed=0)
-        chance = model.matching(batch, *feats)
-    assert isinstance(model.matching.formulation, RandomAssignment)
+        chance = _chance_fine(model.fine)(batch, feats, coarse)
     assert torch.equal(learned.patch_pairs.pcd_node_index, chance.patch_pairs.pcd_node_index)
     assert torch.equal(learned.patch_pairs.img_patch_index, chance.patch_pairs.img_patch_index)
     # every pixel row keeps one point, and that point is a real point of its patch pair
-    fine = chance.fine
-    assert len(chance.correspondences) == int(fine.col_mask.any(dim=1).sum()) * fine.scores.shape[1]
-    chosen = fine.assignment.weights.argmax(dim=2)  # (P, m) column of each row
-    assert bool(fine.col_mask.gather(1, chosen).all())
+    correspondences = model.extraction(chance, batch)
+    assert len(correspondences) == int(chance.col_mask.any(dim=1).sum()) * chance.scores.shape[1]
+    chosen = chance.plan.weights.argmax(dim=2)  # (P, m) column of each row
+    assert bool(chance.col_mask.gather(1, chosen).all())
 
 
-def test_random_fine_stage_needs_a_fine_stage() -> None:
-    model, _ = _model("cpu", "oracle")
-    with pytest.raises(TypeError, match="coarse-to-fine"):
-        use_random_fine_stage(model.matching, seed=0)
+def test_chance_is_reproducible_per_pair() -> None:
+    """Chance on a pair draws the same points whether the pair comes alone or after another pair."""
+    model, cfg = _model("cpu", "chance", "model.extraction.threshold=0.0")
+    model.eval()
+    first = plane_batch(cfg.scale.image_height, cfg.scale.image_width, seed=0)
+    second = dataclasses.replace(plane_batch(cfg.scale.image_height, cfg.scale.image_width, seed=1), pair_id=["plane/1"])
+    alone = model.extraction(_stages(model, second)[2], second)
+    _stages(model, first)  # an earlier call must not change the draws
+    again = model.extraction(_stages(model, second)[2], second)
+    torch.testing.assert_close(alone.points, again.points)
+    other_pair = dataclasses.replace(second, pair_id=["plane/2"])
+    moved = model.extraction(_stages(model, other_pair)[2], other_pair)
+    assert not torch.equal(moved.points, alone.points)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import json
 import math
 from dataclasses import dataclass
@@ -29,7 +31,9 @@ from dmm_align.metrics import (
     scene_id,
     write_metrics_json,
 )
-from dmm_align.types import Correspondences, MatchingOutput, PairBatch, PatchPairs, PoseEstimate, StepOutput
+from dmm_align.models.base import HingeOutput
+from dmm_align.models.loop import LoopRound
+from dmm_align.types import Correspondences, PairBatch, PatchPairs, PoseEstimate, StepOutput
 
 H, W = 24, 32
 K = torch.tensor([[30.0, 0.0, 15.5], [0.0, 30.0, 11.5], [0.0, 0.0, 1.0]], dtype=torch.float64)
@@ -128,7 +132,9 @@ def make_step(pairs: list[Pair]) -> StepOutput:
     eye = torch.eye(4, dtype=torch.float64)
     transforms = torch.stack([p.estimate if p.estimate is not None else eye for p in pairs])
     pose = PoseEstimate(transforms, success, "ransac")
-    return StepOutput(batch, MatchingOutput(Correspondences.cat(parts), patch_pairs), pose)
+    correspondences = Correspondences.cat(parts)
+    rounds = (LoopRound(0, None, correspondences, HingeOutput(correspondences), None),)
+    return StepOutput(batch, None, None, rounds, patch_pairs, pose)
 
 
 def evaluate(pair: Pair, thresholds: Thresholds = MATR, mask_invalid: bool = False):
@@ -326,7 +332,7 @@ def test_summary_reset_mask_and_pose_key():
     assert default.update_count == 0
     step = make_step([make_pair()])
     bad = PoseEstimate(translated(T_GT, (0.5, 0, 0))[None], torch.tensor([True]), "dpnp")
-    step = StepOutput(step.batch, step.matching, step.pose, extra_poses={"dpnp": bad})
+    step = dataclasses.replace(step, extra_poses={"dpnp": bad})
     hinge = RegistrationMetrics(pose_key="dpnp")
     hinge.update(step)
     assert hinge.compute()["overall"]["RR"] == 0.0 and hinge.compute()["pose_source"] == "dpnp"
@@ -344,9 +350,11 @@ def test_metrics_json_round_trip(tmp_path):
     path = write_metrics_json(tmp_path / "out" / "metrics.json", summary, split="test", pose_source="ransac")
     assert [p.name for p in path.parent.iterdir()] == ["metrics.json"]  # no temporary file left
     document = read_metrics_json(path)
-    keys = ["schema", "split", "pose_source", "thresholds", "overall", "per_scene", "num_pairs", "num_failed"]
+    keys = ["schema", "split", "pose_source", "correspondences", "thresholds", "overall", "per_scene", "num_pairs",
+            "num_failed"]
     assert list(document) == keys
     assert document["schema"] == 1 and document["split"] == "test" and document["pose_source"] == "ransac"
+    assert document["correspondences"] == "round 0, after the hinge"
     assert document["overall"]["PIR"] is None and document["per_scene"]["B"]["RTE_m"] is None
     assert document["overall"]["RR"] == pytest.approx(1 / 3)
     assert document["per_scene"]["A"]["num_pairs"] == 3

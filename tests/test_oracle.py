@@ -32,14 +32,14 @@ def test_oracle_registers_every_pair(tmp_path: Path) -> None:
 @pytest.mark.parametrize("outlier_fraction", [0.25, 0.5])
 def test_oracle_with_outliers(tmp_path: Path, outlier_fraction: float) -> None:
     summary = run_task(
-        "eval", ["model=oracle", f"model.matching.outlier_fraction={outlier_fraction}", *PAIRS], tmp_path
+        "eval", ["model=oracle", f"model.extraction.outlier_fraction={outlier_fraction}", *PAIRS], tmp_path
     )
     assert abs(summary["overall"]["IR"] - (1 - outlier_fraction)) <= 0.05
     assert summary["overall"]["RR"] >= 0.9
 
 
 def test_oracle_with_pixel_noise_stays_registered(tmp_path: Path) -> None:
-    summary = run_task("eval", ["model=oracle", "model.matching.pixel_noise=2.0", *PAIRS], tmp_path)
+    summary = run_task("eval", ["model=oracle", "model.extraction.pixel_noise=2.0", *PAIRS], tmp_path)
     assert summary["overall"]["RR"] >= 0.9
 
 

@@ -1,7 +1,11 @@
 metrics:
   _target_: dmm_align.metrics.callback.RegistrationMetricsCallback
-  # matr: 2D3D-MATR (IR 5 cm, FMR 0.1, RMSE 10 cm); diff2i2p: (2.5 cm, 0.25, 3 cm)
-  thresholds: matr
+  # the protocol's thresholds (protocol=matr: 2D3D-MATR's IR 5 cm, FMR 0.1, RMSE 10 cm; protocol=diff2i2p)
+  thresholds:
+    inlier_m: ${protocol.inlier_m}
+    fmr_ratio: ${protocol.fmr_ratio}
+    rmse_m: ${protocol.rmse_m}
+  max_depth: ${protocol.max_depth_m}
   # false: pixels without valid query depth count as IR outliers (as 2D3D-MATR's eval.py)
   mask_invalid_depth: false
   write_dir: ${paths.run_dir}

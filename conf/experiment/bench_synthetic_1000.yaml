@@ -15,20 +15,20 @@ model:
   optimizer:
     # the reference lr (1e-4) learns too slowly for this budget; 1e-3 collapses the coarse attention
     lr: 2.0e-4
-  matching:
+  extraction:
     # a dustbin lowers the weights it claims instead of vetoing rows: early in training it claims nearly
     # every row, and vetoing leaves too few correspondences for the pose
     reject_dustbin_rows: false
     # the pose solver gets each pair's most confident correspondences
     max_correspondences: 200
-    coarse:
-      max_train_pairs: 64
-      # the fine stage trains on patch pairs that overlap (GeoTransformer's target generator: 0.1)
-      train_min_overlap: 0.1
+  coarse:
+    max_train_pairs: 64
+    # the fine stage trains on patch pairs that overlap (GeoTransformer's target generator: 0.1)
+    train_min_overlap: 0.1
   val_ransac_iterations: 1000
 data:
   max_pairs:
     val: 16
     test: 32
 # the protocol's RANSAC iterations for the final test
-test_ransac_iterations: 50000
+test_ransac_iterations: ${protocol.ransac_iterations}

@@ -9,8 +9,8 @@ defaults:
   - _self_
 
 model:
-  matching:
-    extraction_threshold: 0.0
+  extraction:
+    threshold: 0.0
     max_correspondences: 100
 data:
   max_pairs:

@@ -12,5 +12,5 @@ trainer:
   max_steps: 3000
   val_check_interval: 1000
 model:
-  matching:
+  extraction:
     rank_by_score: true

@@ -14,13 +14,12 @@ model:
   optimizer:
     # the reference lr (1e-4) learns too slowly for this budget; 1e-3 collapses the coarse attention
     lr: 2.0e-4
-  matching:
-    coarse:
-      max_train_pairs: 64
+  coarse:
+    max_train_pairs: 64
   val_ransac_iterations: 1000
 data:
   max_pairs:
     val: 16
     test: 32
 # the protocol's RANSAC iterations for the final test
-test_ransac_iterations: 50000
+test_ransac_iterations: ${protocol.ransac_iterations}

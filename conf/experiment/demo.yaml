@@ -19,9 +19,8 @@ model:
   optimizer:
     # as the benchmark budgets: the reference lr (1e-4) is slow at this budget, 1e-3 collapses the attention
     lr: 2.0e-4
-  matching:
-    coarse:
-      max_train_pairs: 64
+  coarse:
+    max_train_pairs: 64
   val_ransac_iterations: 1000
 data:
   max_pairs:

@@ -2,7 +2,12 @@
 # each candidate patch pair. Only the coarse loss trains (the random fine stage's loss is 0).
 defaults:
   - matr_baseline
-  - override matching: random_in_patches
+  - override formulation@fine.formulation: random
   - _self_
 
 name: chance
+fine:
+  descriptor_correspondences: 0
+extraction:
+  # weights are uniform in (0, 1]: 0 keeps every row; a cap keeps a random subset
+  threshold: 0.0

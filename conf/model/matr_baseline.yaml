@@ -1,16 +1,30 @@
-# The 2D3D-MATR-style baseline: ResNet-FPN + KPConv-FPN, coarse patch matching, mutual top-k fine matching.
+# The 2D3D-MATR-style baseline: ResNet-FPN + KPConv-FPN, coarse patch matching, mutual top-k fine matching,
+# open loop (no refinement rounds), no hinge, no teacher. The other presets change one axis of it.
 defaults:
   - image_backbone: resnet_fpn
   - point_backbone: kpconv_fpn
-  - matching: mutual_topk
+  - coarse: patch_attention
+  - fine: local
+  - formulation@fine.formulation: mutual_topk
+  - extraction: best_per_row
   - refinement: none
   - hinge: none
-  - distillation: none
+  - geometry: zbuffer
+  - teacher: none
   - pose_solver: ransac_p3p
   - _self_
 
 _target_: dmm_align.models.module.RegistrationModule
 name: matr_baseline
+# refinement rounds of the loop (0: open loop, the refinement never runs)
+loop_iterations: 0
+fine:
+  # 2D3D-MATR's own fine loss: a circle loss over 256 GT correspondences sampled across the whole pair
+  # (term fine_desc), beside the per-patch-pair circle loss of the formulation (term fine)
+  descriptor_correspondences: 256
+extraction:
+  # minimal cosine of a mutual match (2D3D-MATR: 0.75)
+  threshold: 0.75
 loss_weights:
   coarse: 1.0
   fine: 1.0

@@ -3,15 +3,19 @@
 defaults:
   - image_backbone: none
   - point_backbone: none
-  - matching: oracle
+  - coarse: none
+  - fine: none
+  - extraction: oracle
   - refinement: none
   - hinge: none
-  - distillation: none
+  - geometry: zbuffer
+  - teacher: none
   - pose_solver: ransac_p3p
   - _self_
 
 _target_: dmm_align.models.module.RegistrationModule
 name: oracle
+loop_iterations: 0
 loss_weights: {}
 optimizer: null
 scheduler: null

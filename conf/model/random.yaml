@@ -1,7 +1,7 @@
 # Chance: random pixels paired with random points through the real evaluation path.
 defaults:
   - oracle
-  - override matching: random
+  - override extraction: random
   - _self_
 
 name: random

@@ -22,14 +22,14 @@ from dmm_align.geometry.se3 import (
     so3_exp,
     translation_error,
 )
-from dmm_align.geometry.state import geometric_state_from_pose
+from dmm_align.geometry.state import geometric_state, zbuffer_batch
 
 __all__ = [
     "apply_transform",
     "backproject",
     "compose",
     "depth_to_points",
-    "geometric_state_from_pose",
+    "geometric_state",
     "inverse_transform",
     "make_transform",
     "pixel_grid",
@@ -43,4 +43,6 @@ __all__ = [
     "so3_exp",
     "translation_error",
     "weighted_procrustes",
+    "zbuffer",
+    "zbuffer_batch",
 ]

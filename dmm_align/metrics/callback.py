@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -23,7 +24,8 @@ class RegistrationMetricsCallback(L.Callback):
     ``metrics.json`` and ``metrics.md`` are written into ``write_dir`` (rank 0) when it is set.
 
     Args:
-        thresholds: threshold preset name (``"matr"``, ``"diff2i2p"``).
+        thresholds: a threshold preset name (``"matr"``, ``"diff2i2p"``) or ``{inlier_m, fmr_ratio, rmse_m}``
+            (the config passes the ``protocol`` node's).
         mask_invalid_depth: leave correspondences without valid query depth out of IR (default: outliers).
         write_dir: folder for the test-stage ``metrics.json`` / ``metrics.md``; nothing is written when None.
         max_depth: query depths above this (metres) are invalid.
@@ -32,17 +34,16 @@ class RegistrationMetricsCallback(L.Callback):
 
     def __init__(
         self,
-        thresholds: str = "matr",
+        thresholds: str | Mapping[str, float] = "matr",
         mask_invalid_depth: bool = False,
         write_dir: str | None = None,
         max_depth: float = 6.0,
         pose_key: str | None = None,
     ) -> None:
         super().__init__()
-        if thresholds not in THRESHOLD_PRESETS:
+        if isinstance(thresholds, str) and thresholds not in THRESHOLD_PRESETS:
             presets = ", ".join(sorted(THRESHOLD_PRESETS))
             raise KeyError(f"unknown threshold preset {thresholds!r}; presets: {presets}")
-        self.threshold_preset = thresholds
         self.thresholds = get_thresholds(thresholds)
         self.mask_invalid_depth = bool(mask_invalid_depth)
         self.write_dir = None if write_dir is None else Path(write_dir)

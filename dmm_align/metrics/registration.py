@@ -277,10 +277,19 @@ def evaluate_step(
     mask_invalid: bool = False,
     max_depth: float = 6.0,
 ) -> list[PairMetrics]:
-    """Metrics of every pair of a step: ``step.matching.correspondences`` against ``step.batch``, with
-    ``step.pose`` as the estimate and ``step.matching.patch_pairs`` for PIR."""
-    batch, matching, pose = step.batch, step.matching, step.pose
-    patch_pairs = matching.patch_pairs
+    """Metrics of every pair of a step: ``step.correspondences`` (the ones the pose was solved from)
+    against ``step.batch``, with ``step.pose`` as the estimate and ``step.patch_pairs`` for PIR.
+
+    Raises:
+        ValueError: when the batch has no ground truth or the step no evaluated pose.
+    """
+    batch, pose = step.batch, step.pose
+    if not batch.has_ground_truth:
+        raise ValueError("registration metrics need query depth and GT poses in the batch")
+    if pose is None:
+        raise ValueError("registration metrics need an evaluated pose (a training step solves none)")
+    patch_pairs = step.patch_pairs
+    correspondences = step.correspondences
     results = []
     for b in range(batch.batch_size):
         is_inlier = None
@@ -289,7 +298,7 @@ def evaluate_step(
         estimate = pose.transform[b] if bool(pose.success[b]) else None
         results.append(
             evaluate_pair(
-                matching.correspondences.of_sample(b),
+                correspondences.of_sample(b),
                 batch.depth[b],
                 batch.intrinsics[b],
                 batch.cloud_to_image[b],

@@ -2,7 +2,7 @@
 
 ``metrics.json``::
 
-    {"schema": 1, "split": "test", "pose_source": "ransac",
+    {"schema": 1, "split": "test", "pose_source": "ransac", "correspondences": "round 0, after the hinge",
      "thresholds": {"preset", "inlier_m", "fmr_ratio", "rmse_m", "max_depth_m", "mask_invalid_depth"},
      "overall": {"IR", "FMR", "RR", "PIR", "RRE_deg", "RTE_m"},
      "per_scene": {scene: {"IR", "FMR", "RR", "PIR", "RRE_deg", "RTE_m", "num_pairs"}},
@@ -35,7 +35,8 @@ __all__ = [
 
 METRICS_SCHEMA = 1
 _TOP_KEYS = (
-    "schema", "split", "pose_source", "thresholds", "overall", "per_scene", "num_pairs", "num_failed"
+    "schema", "split", "pose_source", "correspondences", "thresholds", "overall", "per_scene", "num_pairs",
+    "num_failed",
 )
 _PERCENT = ("IR", "FMR", "RR", "PIR")
 
@@ -63,6 +64,7 @@ def summary_to_dict(
         "schema": METRICS_SCHEMA,
         "split": split if split is not None else source.get("split"),
         "pose_source": pose_source if pose_source is not None else source.get("pose_source"),
+        "correspondences": source.get("correspondences"),
         "thresholds": dict(source.get("thresholds", {})),
         "overall": overall,
         "per_scene": per_scene,
@@ -110,7 +112,9 @@ def write_metrics_json(
 def read_metrics_json(path: str | os.PathLike[str]) -> dict[str, Any]:
     """Reads a ``metrics.json`` and checks its schema (raises ValueError on a mismatch)."""
     document = json.loads(Path(path).read_text(encoding="utf-8"))
-    if document.get("schema") != METRICS_SCHEMA or set(document) != set(_TOP_KEYS):
+    # "correspondences" is absent from files written before the staged step recorded it
+    required = set(_TOP_KEYS) - {"correspondences"}
+    if document.get("schema") != METRICS_SCHEMA or not required <= set(document) <= set(_TOP_KEYS):
         raise ValueError(f"{path}: not a schema-{METRICS_SCHEMA} metrics.json (keys {list(document)})")
     return document
 

@@ -54,6 +54,8 @@ class RegistrationSummary(TypedDict):
         num_failed: pairs on which the pose solver failed.
         thresholds: ``{preset, inlier_m, fmr_ratio, rmse_m, max_depth_m, mask_invalid_depth}``.
         pose_source: solver that produced the evaluated poses ("ransac", ...), None when unknown.
+        correspondences: which correspondences IR was measured on and the pose solved from (the last loop
+            round's, after the hinge: ``"round L, after the hinge"``), None when unknown.
     """
 
     overall: dict[str, float | None]
@@ -62,6 +64,7 @@ class RegistrationSummary(TypedDict):
     num_failed: int
     thresholds: dict[str, Any]
     pose_source: str | None
+    correspondences: str | None
 
 
 def _mean(values: Tensor) -> float | None:
@@ -113,6 +116,7 @@ class RegistrationMetrics(torchmetrics.Metric):
         self.pose_key = pose_key
         self.scene_names: dict[int, str] = {}
         self.pose_sources: set[str] = set()
+        self.correspondence_sources: set[str] = set()
         self.add_state("scene_ids", default=[], dist_reduce_fx="cat")
         for name in _VALUE_STATES:
             self.add_state(name, default=[], dist_reduce_fx="cat")
@@ -120,12 +124,16 @@ class RegistrationMetrics(torchmetrics.Metric):
     def reset(self) -> None:
         super().reset()
         self.pose_sources = set()
+        self.correspondence_sources = set()
 
     def update(self, step: StepOutput) -> None:  # type: ignore[override]
         """Evaluates every pair of ``step`` (see :func:`dmm_align.metrics.registration.evaluate_step`)."""
         if self.pose_key is not None:
             step = replace(step, pose=step.extra_poses[self.pose_key])
+        if step.pose is None:
+            raise ValueError("registration metrics need an evaluated pose (a training step solves none)")
         self.pose_sources.add(step.pose.source)
+        self.correspondence_sources.add(f"round {step.rounds[-1].index}, after the hinge")
         self.update_pairs(evaluate_step(step, self.thresholds, self.mask_invalid_depth, self.max_depth))
 
     def update_pairs(self, pairs: list[PairMetrics]) -> None:
@@ -175,6 +183,7 @@ class RegistrationMetrics(torchmetrics.Metric):
         """Per-scene means and their unweighted mean (see the module docstring)."""
         self._merge_scene_names()
         source = ", ".join(sorted(self.pose_sources)) if self.pose_sources else None
+        correspondences = "; ".join(sorted(self.correspondence_sources)) if self.correspondence_sources else None
         if isinstance(self.scene_ids, list) and not self.scene_ids:
             overall = {name: None for name in METRIC_NAMES}
             return RegistrationSummary(
@@ -184,6 +193,7 @@ class RegistrationMetrics(torchmetrics.Metric):
                 num_failed=0,
                 thresholds=self._threshold_dict(),
                 pose_source=source,
+                correspondences=correspondences,
             )
         ids = dim_zero_cat(self.scene_ids)
         values = {name: dim_zero_cat(getattr(self, name)) for name in _VALUE_STATES}
@@ -209,4 +219,5 @@ class RegistrationMetrics(torchmetrics.Metric):
             num_failed=int((values["success"] < 0.5).sum()),
             thresholds=self._threshold_dict(),
             pose_source=source,
+            correspondences=correspondences,
         )

@@ -9,7 +9,7 @@ from dataclasses import dataclass
 
 from torch import Tensor
 
-__all__ = ["ImageFeatures", "PointPyramid", "PointFeatures"]
+__all__ = ["ImageFeatures", "PointPyramid", "PointFeatures", "PairFeatures"]
 
 
 @dataclass(frozen=True)
@@ -110,3 +110,16 @@ class PointFeatures:
     @property
     def dim_f(self) -> int:
         return int(self.feats_f.shape[1])
+
+
+@dataclass(frozen=True)
+class PairFeatures:
+    """Both sides' features of a batch: the output of the encode stage.
+
+    Attributes:
+        img: image features, None when the image backbone is ``none``.
+        pcd: point features, None when the point backbone is ``none``.
+    """
+
+    img: ImageFeatures | None
+    pcd: PointFeatures | None

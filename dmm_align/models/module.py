@@ -1,4 +1,4 @@
-"""The thin LightningModule: it composes the built components and runs one shared step."""
+"""The thin LightningModule: it composes the built stages and runs one shared step."""
 
 from __future__ import annotations
 
@@ -10,23 +10,50 @@ import lightning as L
 import torch
 from torch import Tensor
 
-from dmm_align.models.base import Distillation, Hinge, ImageBackbone, Matching, PointBackbone, Refinement
-from dmm_align.types import PairBatch, PoseEstimate, StepOutput
+from dmm_align.checkpoints import CONFIG_KEY, CONFIG_VERSION, CONFIG_VERSION_KEY, checkpoint_version, migrate_state_dict
+from dmm_align.models.base import (
+    CoarseStage,
+    Extraction,
+    FineStage,
+    Geometry,
+    Hinge,
+    HingeInput,
+    ImageBackbone,
+    PointBackbone,
+    Refinement,
+    Teacher,
+    TeacherInput,
+)
+from dmm_align.models.features import PairFeatures
+from dmm_align.models.loop import LoopRound
+from dmm_align.models.matching.coarse import CoarseMatches
+from dmm_align.models.matching.fine import LocalAssignment
+from dmm_align.models.pose_solvers import PoseSolver
+from dmm_align.profiling import stage_range
+from dmm_align.types import GeometricState, PairBatch, PoseEstimate, StepOutput
 
-__all__ = ["RegistrationModule"]
-
-CONFIG_KEY = "dmm_align_config"
+__all__ = ["RegistrationModule", "CONFIG_KEY"]
 
 log = logging.getLogger(__name__)
 
 
 class RegistrationModule(L.LightningModule):
-    """Features -> matching -> refinement -> hinge -> pose, with the teacher's losses at training time.
+    """The DMM-Align step as its stages: encode -> coarse -> fine -> the loop (extract -> hinge -> geometry,
+    then refine -> extract -> hinge -> geometry for ``loop_iterations`` rounds) -> teacher (training) ->
+    pose (evaluation).
 
     Args:
-        image_backbone, point_backbone, matching, refinement, hinge, distillation: built components.
+        image_backbone, point_backbone: the encode stage.
+        coarse: patch pairs, their ground truth and the coarse loss.
+        fine: the soft local assignment inside the patch pairs.
+        extraction: the assignment -> weighted correspondences.
+        refinement: the assignment + the geometric state -> a refined assignment (rounds 1..L).
+        hinge: the correspondences -> a pose (and its losses).
+        geometry: a pose -> the geometric state.
+        teacher: the training-time teacher (losses only; gone at inference).
         pose_solver: the evaluation pose solver (PnP-RANSAC).
-        loss_weights: lambda per named loss term; every term a component emits must have one.
+        loop_iterations: L, the refinement rounds (0: open loop, the refinement never runs).
+        loss_weights: lambda per named loss term; every term a stage emits must have one.
         optimizer: a partial of a torch optimizer (``_partial_: true`` in the config).
         scheduler: a partial of a torch LR scheduler, stepped per epoch.
         val_ransac_iterations: RANSAC iterations during validation (None: the solver's own).
@@ -39,11 +66,15 @@ class RegistrationModule(L.LightningModule):
         self,
         image_backbone: ImageBackbone,
         point_backbone: PointBackbone,
-        matching: Matching,
+        coarse: CoarseStage,
+        fine: FineStage,
+        extraction: Extraction,
         refinement: Refinement,
         hinge: Hinge,
-        distillation: Distillation,
-        pose_solver: torch.nn.Module,
+        geometry: Geometry,
+        teacher: Teacher,
+        pose_solver: PoseSolver,
+        loop_iterations: int = 0,
         loss_weights: dict[str, float] | None = None,
         optimizer: Callable[..., torch.optim.Optimizer] | None = None,
         scheduler: Callable[..., Any] | None = None,
@@ -52,13 +83,19 @@ class RegistrationModule(L.LightningModule):
         name: str = "model",
     ) -> None:
         super().__init__()
+        if loop_iterations < 0:
+            raise ValueError(f"model.loop_iterations must be >= 0, got {loop_iterations}")
         self.image_backbone = image_backbone
         self.point_backbone = point_backbone
-        self.matching = matching
+        self.coarse = coarse
+        self.fine = fine
+        self.extraction = extraction
         self.refinement = refinement
         self.hinge = hinge
-        self.distillation = distillation
+        self.geometry = geometry
+        self.teacher = teacher
         self.pose_solver = pose_solver
+        self.loop_iterations = loop_iterations
         self.loss_weights = dict(loss_weights or {})
         self.optimizer_factory = optimizer
         self.scheduler_factory = scheduler
@@ -81,33 +118,120 @@ class RegistrationModule(L.LightningModule):
             return None
         return sum(self.loss_weights[name] * value for name, value in terms.items())
 
-    def _solve_pose(self, step_matching, batch: PairBatch, stage: str) -> PoseEstimate:
-        iterations = self.val_ransac_iterations if stage == "val" else None
-        return self.pose_solver(
-            step_matching.detach(), batch.intrinsics, batch.batch_size, iterations=iterations
-        )
+    # ------------------------------------------------------------------------------------------------------
+    # the step
 
     def model_step(self, batch: PairBatch, stage: str) -> StepOutput:
-        """The shared step. The RANSAC pose is solved outside training only."""
-        img_feats = self.image_backbone(batch.image)
-        pcd_feats = self.point_backbone(batch.points, batch.lengths)
-        matching = self.refinement(self.matching(batch, img_feats, pcd_feats), batch)
-        hinge = self.hinge(matching.correspondences, batch)
-        terms = {**matching.losses, **hinge.losses}
-        if stage == "train":
-            terms.update(self.distillation(batch, img_feats, hinge))
-        loss = self.weighted_loss(terms)
-        if stage == "train":
-            return StepOutput(batch, matching, _no_pose(batch), loss, terms)
-        pose = self._solve_pose(hinge.correspondences, batch, stage)
-        extra = {hinge.pose.source: hinge.pose} if hinge.pose is not None else {}
-        return StepOutput(batch, matching, pose, loss, terms, extra)
+        """The shared step, as its stages. Training solves no evaluation pose; evaluation runs no teacher."""
+        training = stage == "train"
+        feats = self.encode(batch)                                             # 1. image and point features
+        with stage_range("coarse"):
+            coarse = self.coarse(batch, feats)                                 # 2. patch pairs, coarse loss
+        with stage_range("fine"):
+            assignment = self.fine(batch, feats, coarse)                       # 3. soft local assignment
+        rounds = self.close_loop(batch, feats, assignment, training)           # 4-5. extract, hinge, geometry; refine
+        teacher_terms = self.distil(batch, feats, rounds[-1]) if training else {}  # 6. teacher (training)
+        pose = None if training else self.solve_pose(rounds[-1], batch, stage)     # 7. evaluated pose
+        return self._output(batch, coarse, rounds, pose, teacher_terms)
+
+    def encode(self, batch: PairBatch) -> PairFeatures:
+        """Stage 1: both sides' features."""
+        with stage_range("encode.image"):
+            img = self.image_backbone(batch.image)
+        with stage_range("encode.points"):
+            pcd = self.point_backbone(batch.points, batch.lengths)
+        return PairFeatures(img, pcd)
+
+    def close_loop(
+        self, batch: PairBatch, feats: PairFeatures, assignment: LocalAssignment | None, training: bool
+    ) -> tuple[LoopRound, ...]:
+        """Stages 4-5: round 0 on the fine assignment, then ``loop_iterations`` refinement rounds, each on the
+        previous round's geometric state."""
+        teacher_reads_pose = training and self.teacher.needs_state
+        rounds = [self._round(0, batch, feats, assignment, None, self.loop_iterations > 0 or teacher_reads_pose)]
+        for index in range(1, self.loop_iterations + 1):
+            with stage_range("refine"):
+                assignment = self.refinement(assignment, rounds[-1].state, batch, feats)
+            needed = index < self.loop_iterations or teacher_reads_pose
+            rounds.append(self._round(index, batch, feats, assignment, rounds[-1], needed))
+        return tuple(rounds)
+
+    def _round(
+        self,
+        index: int,
+        batch: PairBatch,
+        feats: PairFeatures,
+        assignment: LocalAssignment | None,
+        previous: LoopRound | None,
+        pose_needed: bool,
+    ) -> LoopRound:
+        """extract -> hinge -> geometry; the state is rendered only when a later stage reads it."""
+        with stage_range("extract"):
+            correspondences = self.extraction(assignment, batch)
+        initial = None if previous is None else previous.hinge.pose
+        with stage_range("hinge"):
+            hinge = self.hinge(HingeInput(batch, feats, assignment, correspondences, initial, pose_needed))
+        state = None
+        if pose_needed and hinge.pose is not None:
+            with stage_range("geometry"):
+                state = self.geometry(hinge.pose.transform, batch, assignment)
+        return LoopRound(index, assignment, correspondences, hinge, state)
+
+    def distil(self, batch: PairBatch, feats: PairFeatures, final: LoopRound) -> dict[str, Tensor]:
+        """Stage 6: the teacher's loss terms, with the final pose's and the GT pose's geometric states."""
+        gt_state: GeometricState | None = None
+        if self.teacher.needs_state:
+            with stage_range("geometry"):
+                gt_state = self.geometry(batch.cloud_to_image, batch, final.assignment)
+        pose = final.hinge.pose
+        with stage_range("teacher"):
+            return self.teacher(TeacherInput(batch, feats, final.assignment, pose, final.state, gt_state)).losses
+
+    def solve_pose(self, final: LoopRound, batch: PairBatch, stage: str) -> PoseEstimate:
+        """Stage 7: the protocol's PnP-RANSAC on the final correspondences (cheaper during validation)."""
+        iterations = self.val_ransac_iterations if stage == "val" else None
+        with stage_range("pose"):
+            return self.pose_solver(
+                final.hinge.correspondences.detach(), batch.intrinsics, batch.batch_size, iterations=iterations
+            )
+
+    def _output(
+        self,
+        batch: PairBatch,
+        coarse: CoarseMatches | None,
+        rounds: tuple[LoopRound, ...],
+        pose: PoseEstimate | None,
+        teacher_terms: dict[str, Tensor],
+    ) -> StepOutput:
+        """Gathers the stages' loss terms (the losses of every round's hinge) and diagnostics."""
+        final = rounds[-1]
+        assignment = final.assignment
+        terms: dict[str, Tensor] = {}
+        if coarse is not None:
+            terms.update(coarse.losses)
+        if rounds[0].assignment is not None:
+            terms.update(rounds[0].assignment.losses)
+        for loop_round in rounds:
+            for name, value in loop_round.hinge.losses.items():
+                terms[name] = terms[name] + value if name in terms else value
+        terms.update(teacher_terms)
+        with stage_range("losses"):
+            loss = self.weighted_loss(terms)
+        diagnostics = {} if rounds[0].assignment is None else dict(rounds[0].assignment.diagnostics)
+        extra = {}
+        if final.hinge.pose is not None and final.hinge.pose.source != "ransac":
+            extra[final.hinge.pose.source] = final.hinge.pose
+        patch_pairs = assignment.patch_pairs if assignment is not None else (None if coarse is None else coarse.pairs)
+        return StepOutput(batch, coarse, assignment, rounds, patch_pairs, pose, loss, terms, diagnostics, extra)
+
+    # ------------------------------------------------------------------------------------------------------
+    # Lightning hooks
 
     def _log_losses(self, output: StepOutput, stage: str) -> None:
         size = output.batch.batch_size
         for name, value in output.loss_terms.items():
             self.log(f"{stage}/{name}", value.detach(), batch_size=size)
-        for name, value in output.matching.diagnostics.items():
+        for name, value in output.diagnostics.items():
             if not torch.isnan(value):
                 self.log(f"{stage}/{name}", value.detach(), batch_size=size)
         if output.loss is not None:
@@ -159,12 +283,12 @@ class RegistrationModule(L.LightningModule):
     def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         if self.run_config is not None:
             checkpoint[CONFIG_KEY] = self.run_config
+            checkpoint[CONFIG_VERSION_KEY] = CONFIG_VERSION
 
-
-def _no_pose(batch: PairBatch) -> PoseEstimate:
-    eye = torch.eye(4, dtype=batch.cloud_to_image.dtype, device=batch.cloud_to_image.device)
-    return PoseEstimate(
-        transform=eye.expand(batch.batch_size, 4, 4).clone(),
-        success=torch.zeros(batch.batch_size, dtype=torch.bool, device=eye.device),
-        source="none",
-    )
+    def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        """A resumed run of an older layout: its weights under the current parameter names (Lightning loads
+        ``checkpoint["state_dict"]`` after this hook)."""
+        version = checkpoint_version(checkpoint)
+        if version < CONFIG_VERSION:
+            checkpoint["state_dict"] = migrate_state_dict(checkpoint["state_dict"], version)
+            checkpoint[CONFIG_VERSION_KEY] = CONFIG_VERSION

@@ -1,4 +1,8 @@
-"""Matchers that need no features: the ground-truth oracle (the platform's self-check) and chance."""
+"""Extractions that read no assignment: the ground-truth oracle (the platform's self-check) and global chance.
+
+Models built on them have no encoders, coarse or fine stage (every one ``none``): the correspondences come
+from the batch alone, and everything downstream (hinge, geometry, pose, metrics) runs as for a learned model.
+"""
 
 from __future__ import annotations
 
@@ -10,11 +14,11 @@ from scipy.spatial import cKDTree
 from torch import Tensor
 
 from dmm_align.geometry import apply_transform, backproject, inverse_transform
-from dmm_align.models.base import Matching
+from dmm_align.models.base import Extraction
 from dmm_align.registry import AXES
-from dmm_align.types import Correspondences, MatchingOutput, PairBatch
+from dmm_align.types import Correspondences, PairBatch
 
-__all__ = ["OracleMatching", "RandomMatching"]
+__all__ = ["OracleExtraction", "RandomExtraction"]
 
 
 def _valid_pixels(depth: Tensor, max_depth: float) -> Tensor:
@@ -23,8 +27,8 @@ def _valid_pixels(depth: Tensor, max_depth: float) -> Tensor:
     return torch.stack([cols, rows], dim=-1).to(depth.dtype)
 
 
-@AXES["matching"].register("oracle")
-class OracleMatching(Matching):
+@AXES["extraction"].register("oracle")
+class OracleExtraction(Extraction):
     """Ground-truth correspondences: query pixels with valid depth, lifted and moved into the cloud frame
     with the GT pose, matched to their nearest cloud point when it lies within ``max_distance``.
 
@@ -48,7 +52,7 @@ class OracleMatching(Matching):
     ) -> None:
         super().__init__()
         if not 0.0 <= outlier_fraction <= 1.0:
-            raise ValueError(f"model.matching.outlier_fraction must lie in [0, 1], got {outlier_fraction}")
+            raise ValueError(f"model.extraction.outlier_fraction must lie in [0, 1], got {outlier_fraction}")
         self.num_correspondences = num_correspondences
         self.pixel_noise = pixel_noise
         self.outlier_fraction = outlier_fraction
@@ -90,13 +94,14 @@ class OracleMatching(Matching):
             batch_index=torch.full((count,), index, dtype=torch.long, device=points.device),
         )
 
-    def forward(self, batch: PairBatch, img_feats: object, pcd_feats: object) -> MatchingOutput:
-        parts = [self._match_sample(batch, b) for b in range(batch.batch_size)]
-        return MatchingOutput(Correspondences.cat(parts))
+    def forward(self, assignment: object, batch: PairBatch) -> Correspondences:
+        if not batch.has_ground_truth:
+            raise ValueError("the oracle extraction needs query depth and GT poses in the batch")
+        return Correspondences.cat([self._match_sample(batch, b) for b in range(batch.batch_size)])
 
 
-@AXES["matching"].register("random")
-class RandomMatching(Matching):
+@AXES["extraction"].register("random")
+class RandomExtraction(Extraction):
     """Chance: random valid-depth pixels paired with random cloud points.
 
     Args:
@@ -111,7 +116,9 @@ class RandomMatching(Matching):
         self.max_depth = max_depth
         self.seed = seed
 
-    def forward(self, batch: PairBatch, img_feats: object, pcd_feats: object) -> MatchingOutput:
+    def forward(self, assignment: object, batch: PairBatch) -> Correspondences:
+        if batch.depth is None:
+            raise ValueError("the random extraction draws pixels with valid depth: the batch needs query depth")
         parts = []
         for index in range(batch.batch_size):
             generator = torch.Generator().manual_seed(self.seed * 2**32 + zlib.crc32(batch.pair_id[index].encode()))
@@ -128,4 +135,4 @@ class RandomMatching(Matching):
                     batch_index=torch.full((count,), index, dtype=torch.long, device=points.device),
                 )
             )
-        return MatchingOutput(Correspondences.cat(parts))
+        return Correspondences.cat(parts)

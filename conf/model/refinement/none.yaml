@@ -1,2 +1,2 @@
-# The stage is absent: its input passes through unchanged.
+# The stage is absent: the loop's rounds extract from the fine assignment unchanged.
 _target_: dmm_align.models.identity.NoRefinement

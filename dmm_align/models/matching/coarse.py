@@ -1,5 +1,5 @@
-"""Coarse matching: patch tokens and point nodes, Fourier positions, self/cross attention, mutual top-k
-patch pairs, and the overlap-aware circle loss (2D3D-MATR / GeoTransformer style)."""
+"""The coarse stage: patch tokens and point nodes, Fourier positions, self/cross attention, mutual top-k
+patch pairs, their ground truth and the overlap-aware circle loss (2D3D-MATR / GeoTransformer style)."""
 
 from __future__ import annotations
 
@@ -10,9 +10,32 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from dmm_align.models.base import CoarseStage
+from dmm_align.models.features import PairFeatures, PointFeatures
 from dmm_align.models.matching.losses import CircleMargins, circle_loss
+from dmm_align.models.matching.patches import (
+    FinePixelGeometry,
+    ImagePatches,
+    PatchOverlaps,
+    PointPatches,
+    fine_pixel_geometry,
+    image_patches,
+    patch_overlaps,
+    point_patches,
+)
+from dmm_align.registry import AXES
+from dmm_align.types import PairBatch, PatchPairs
 
-__all__ = ["FourierEmbedding", "AttentionBlock", "CoarseMatching", "CoarseOutput", "overlap_circle_loss"]
+__all__ = [
+    "FourierEmbedding",
+    "AttentionBlock",
+    "CoarseOutput",
+    "PatchGroundTruth",
+    "CoarseMatches",
+    "CoarseMatching",
+    "NoCoarse",
+    "overlap_circle_loss",
+]
 
 
 class FourierEmbedding(nn.Module):
@@ -81,7 +104,42 @@ class CoarseOutput:
     similarity: Tensor
 
 
-class CoarseMatching(nn.Module):
+@dataclass(frozen=True)
+class PatchGroundTruth:
+    """Ground truth of the coarse level, per sample (from the query depth and the GT pose).
+
+    Attributes:
+        pixels: per sample, its fine pixels lifted into the cloud frame.
+        overlaps: per sample, its GT patch pairs and their overlap ratios (:func:`patch_overlaps`).
+    """
+
+    pixels: tuple[FinePixelGeometry, ...]
+    overlaps: tuple[PatchOverlaps, ...]
+
+
+@dataclass(frozen=True)
+class CoarseMatches:
+    """What the coarse stage returns for a batch.
+
+    Attributes:
+        img_patches: the image patch grid (shared by the batch).
+        node_patches: the node patches, packed over the samples.
+        pairs: the candidate patch pairs (P): mutual top-k at inference, sampled GT pairs in training;
+            ``is_inlier`` says whether a pair is among the GT patch pairs of :func:`patch_overlaps` (None
+            without ground truth). PIR reads the fine stage's in-pair definition instead.
+        ground_truth: the coarse ground truth, None when the batch has none.
+        losses: named, unweighted loss terms (``coarse`` in training).
+    """
+
+    img_patches: ImagePatches
+    node_patches: PointPatches
+    pairs: PatchPairs
+    ground_truth: PatchGroundTruth | None
+    losses: dict[str, Tensor]
+
+
+@AXES["coarse"].register("patch_attention")
+class CoarseMatching(CoarseStage):
     """Patch-level matching between image patches and point nodes.
 
     Args:
@@ -101,6 +159,9 @@ class CoarseMatching(nn.Module):
         train_min_overlap: only GT patch pairs whose overlap ratio exceeds this are sampled for the fine
             stage (GeoTransformer's target generator: 0.1). At 0 every touching pair qualifies, and most rows
             of a barely overlapping pair have no GT point, so the fine loss sees few positives.
+        distance_3d, distance_2d: a fine pixel and a fine point correspond within these (metres, original
+            pixels; the protocol's 3.75 cm / 8 px).
+        max_depth: query depths beyond this are invalid (metres).
     """
 
     def __init__(
@@ -119,6 +180,9 @@ class CoarseMatching(nn.Module):
         fallback_pairs: int = 96,
         max_train_pairs: int = 128,
         train_min_overlap: float = 0.0,
+        distance_3d: float = 0.0375,
+        distance_2d: float = 8.0,
+        max_depth: float = 6.0,
     ) -> None:
         super().__init__()
         self.img_in = nn.Linear(img_dim, hidden_dim)
@@ -138,9 +202,86 @@ class CoarseMatching(nn.Module):
         if not 0.0 <= train_min_overlap < 1.0:
             raise ValueError(f"train_min_overlap must be in [0, 1), got {train_min_overlap}")
         self.train_min_overlap = train_min_overlap
+        self.distance_3d = distance_3d
+        self.distance_2d = distance_2d
+        self.max_depth = max_depth
 
-    def forward(self, img_tokens: Tensor, img_coords: Tensor, pcd_tokens: Tensor, pcd_coords: Tensor) -> CoarseOutput:
-        """Matches one sample.
+    def forward(self, batch: PairBatch, feats: PairFeatures) -> CoarseMatches:
+        """Candidate patch pairs of a batch, with their ground truth and the coarse loss when the batch has GT.
+
+        Raises:
+            ValueError: without image or point features, or in training without ground truth.
+        """
+        if feats.img is None or feats.pcd is None:
+            raise ValueError("the coarse stage needs image and point features (image_backbone / point_backbone)")
+        if self.training and not batch.has_ground_truth:
+            raise ValueError("training the coarse stage needs query depth and GT poses in the batch")
+        pcd_feats = feats.pcd
+        img_patches = image_patches(feats.img, tuple(batch.image.shape[-2:]), self.patch_size)
+        node_patches = point_patches(pcd_feats, self.patch_points, self.min_patch_points, pcd_feats.pyramid.radii[-1] * 2)
+        img_tokens = F.adaptive_avg_pool2d(feats.img.feats_c, img_patches.grid).flatten(2).transpose(1, 2)  # (B, M_p, C)
+        img_coords = self._normalized_centers(img_patches, tuple(batch.image.shape[-2:]))
+        offsets_c = torch.cat([pcd_feats.lengths_c.new_zeros(1), pcd_feats.lengths_c.cumsum(0)])
+        ground_truth = self.ground_truth(batch, pcd_feats, img_patches, node_patches) if batch.has_ground_truth else None
+        losses, selected = [], []
+        for b in range(batch.batch_size):
+            c0, c1 = int(offsets_c[b]), int(offsets_c[b + 1])
+            nodes = pcd_feats.points_c[c0:c1]
+            out = self.attend(img_tokens[b], img_coords, pcd_feats.feats_c[c0:c1], nodes - nodes.mean(0))
+            node_valid = node_patches.node_valid[c0:c1]
+            gt = None if ground_truth is None else ground_truth.overlaps[b]
+            if self.training:
+                losses.append(overlap_circle_loss(out.similarity, gt.img_patch, gt.node, gt.overlap, node_valid))
+                img_patch, node = self._sample_training_pairs(gt, node_valid)
+            else:
+                img_patch, node = self.select(out.similarity, node_valid)
+            is_inlier = None if gt is None else _gt_membership(gt, out.similarity.shape)[img_patch, node]
+            selected.append(PatchPairs(img_patch, node + c0, torch.full_like(node, b), is_inlier))
+        pairs = PatchPairs(
+            torch.cat([p.img_patch_index for p in selected]),
+            torch.cat([p.pcd_node_index for p in selected]),
+            torch.cat([p.batch_index for p in selected]),
+            None if ground_truth is None else torch.cat([p.is_inlier for p in selected]),
+        )
+        coarse_losses = {"coarse": torch.stack(losses).mean()} if self.training else {}
+        return CoarseMatches(img_patches, node_patches, pairs, ground_truth, coarse_losses)
+
+    @staticmethod
+    def _normalized_centers(img_patches: ImagePatches, image_hw: tuple[int, int]) -> Tensor:
+        """(M_p, 2) patch centres in [-1, 1]."""
+        height, width = image_hw
+        centers = img_patches.centers_net
+        norm = torch.tensor([width - 1, height - 1], device=centers.device, dtype=centers.dtype)
+        return centers / norm * 2 - 1
+
+    def _sample_training_pairs(self, gt: PatchOverlaps, node_valid: Tensor) -> tuple[Tensor, Tensor]:
+        """Up to ``max_train_pairs`` random GT pairs above ``train_min_overlap`` (the fine stage's training pairs)."""
+        keep = node_valid[gt.node] & (gt.overlap > self.train_min_overlap)
+        order = torch.randperm(int(keep.sum()), device=keep.device)[: self.max_train_pairs]
+        return gt.img_patch[keep][order], gt.node[keep][order]
+
+    @torch.no_grad()
+    def ground_truth(
+        self, batch: PairBatch, pcd_feats: PointFeatures, img_patches: ImagePatches, node_patches: PointPatches
+    ) -> PatchGroundTruth:
+        """Each sample's fine pixels lifted with the query depth, and its GT patch pairs."""
+        offsets_c = torch.cat([pcd_feats.lengths_c.new_zeros(1), pcd_feats.lengths_c.cumsum(0)])
+        offsets_f = torch.cat([pcd_feats.lengths_f.new_zeros(1), pcd_feats.lengths_f.cumsum(0)])
+        pixels = tuple(fine_pixel_geometry(batch, b, img_patches, self.max_depth) for b in range(batch.batch_size))
+        overlaps = []
+        for b in range(batch.batch_size):
+            c0, c1 = int(offsets_c[b]), int(offsets_c[b + 1])
+            f0, f1 = int(offsets_f[b]), int(offsets_f[b + 1])
+            node_of_point = node_patches.node_of_point[f0:f1]
+            local_node = torch.where(node_of_point >= 0, node_of_point - c0, -1)
+            overlaps.append(patch_overlaps(
+                batch, b, img_patches, pixels[b], pcd_feats.points_f[f0:f1], local_node, c1 - c0,
+                self.distance_3d, self.distance_2d,
+            ))
+        return PatchGroundTruth(pixels, tuple(overlaps))
+
+    def attend(self, img_tokens: Tensor, img_coords: Tensor, pcd_tokens: Tensor, pcd_coords: Tensor) -> CoarseOutput:
+        """Matches one sample's tokens.
 
         Args:
             img_tokens: (M_p, C_i) patch features.
@@ -179,6 +320,21 @@ class CoarseMatching(nn.Module):
             selected = torch.zeros_like(flat, dtype=torch.bool).scatter_(0, best, True).view_as(sim)
         img_patch, node = torch.nonzero(selected, as_tuple=True)
         return img_patch, node
+
+
+def _gt_membership(gt: PatchOverlaps, shape: torch.Size) -> Tensor:
+    """(M_p, N_c) bool: the sample's GT patch pairs as a dense mask."""
+    dense = torch.zeros(shape, dtype=torch.bool, device=gt.node.device)
+    dense[gt.img_patch, gt.node] = True
+    return dense
+
+
+@AXES["coarse"].register("none")
+class NoCoarse(CoarseStage):
+    """No coarse stage (matchers that need none, such as the oracle)."""
+
+    def forward(self, batch: PairBatch, feats: PairFeatures) -> None:
+        return None
 
 
 def overlap_circle_loss(

@@ -35,6 +35,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from dmm_align.models.matching.losses import CircleMargins, fine_circle_loss
+from dmm_align.registry import AXES
 
 __all__ = [
     "FineAssignment",
@@ -115,18 +116,37 @@ class FineAssignment:
 
 
 class FineFormulation(nn.Module, ABC):
-    """A fine formulation: scores of each patch pair -> :class:`FineAssignment`, and its loss."""
+    """A fine formulation (the ``formulation`` axis): scores of each patch pair -> :class:`FineAssignment`,
+    and its loss.
+
+    Attributes:
+        has_dustbin: the dustbin row/column take part in the transport problem.
+        cosine_scores: its scores are cosine similarities of the fine features (hard matching) instead of
+            scaled dot products.
+    """
 
     has_dustbin: ClassVar[bool] = False
+    cosine_scores: ClassVar[bool] = False
+
+    def scores(self, img_feats: Tensor, pcd_feats: Tensor) -> Tensor:
+        """(P, m, n) scores of (P, m, C) pixel and (P, n, C) point features."""
+        if self.cosine_scores:
+            return F.normalize(img_feats, dim=-1) @ F.normalize(pcd_feats, dim=-1).transpose(1, 2)
+        return img_feats @ pcd_feats.transpose(1, 2) / img_feats.shape[-1] ** 0.5
 
     @abstractmethod
-    def forward(self, scores: Tensor, row_mask: Tensor, col_mask: Tensor) -> FineAssignment:
+    def forward(
+        self, scores: Tensor, row_mask: Tensor, col_mask: Tensor, pair_seeds: Tensor | None = None
+    ) -> FineAssignment:
         """Assign the rows of each patch pair to its columns.
 
         Args:
             scores: (P, m, n) matching scores (scaled dot products; cosine similarities for mutual top-k).
             row_mask: (P, m) real rows.
             col_mask: (P, n) real columns.
+            pair_seeds: (P,) long, a seed per patch pair derived from its image / cloud pair, for the
+                formulations that draw random numbers (chance): their draws then depend on the pair alone,
+                not on the batch it came in or on the calls before. Deterministic formulations ignore it.
         """
 
     @abstractmethod
@@ -367,6 +387,7 @@ def assignment_nll(
 # formulations
 
 
+@AXES["formulation"].register("mutual_topk")
 class MutualTopK(FineFormulation):
     """2D3D-MATR-style hard matching: mutual top-k on cosine similarity above a threshold.
 
@@ -386,6 +407,8 @@ class MutualTopK(FineFormulation):
         margins: the circle loss's margins, optima and log scale.
     """
 
+    cosine_scores: ClassVar[bool] = True
+
     def __init__(self, k: int = 1, threshold: float = 0.75, margins: CircleMargins = CircleMargins()) -> None:
         super().__init__()
         if k < 1:
@@ -394,7 +417,9 @@ class MutualTopK(FineFormulation):
         self.threshold = threshold
         self.margins = margins
 
-    def forward(self, scores: Tensor, row_mask: Tensor, col_mask: Tensor) -> FineAssignment:
+    def forward(
+        self, scores: Tensor, row_mask: Tensor, col_mask: Tensor, pair_seeds: Tensor | None = None
+    ) -> FineAssignment:
         entry = row_mask[:, :, None] & col_mask[:, None, :]
         masked = torch.where(entry, scores, float("-inf")).detach()
         row_top = torch.zeros_like(entry)
@@ -447,6 +472,7 @@ class _SinkhornFormulation(FineFormulation):
         return f"iterations={self.iterations}, temperature={self.temperature:g}"
 
 
+@AXES["formulation"].register("strict_ds")
 class StrictDS(_SinkhornFormulation):
     """Strict doubly stochastic: balanced log-space Sinkhorn on the real m' x n' block, no dustbin.
 
@@ -460,7 +486,9 @@ class StrictDS(_SinkhornFormulation):
     of a larger-side element is at most min/max, so the loss is bounded below by -log(min/max), not 0.
     """
 
-    def forward(self, scores: Tensor, row_mask: Tensor, col_mask: Tensor) -> FineAssignment:
+    def forward(
+        self, scores: Tensor, row_mask: Tensor, col_mask: Tensor, pair_seeds: Tensor | None = None
+    ) -> FineAssignment:
         log_kernel = _masked_kernel(scores, row_mask, col_mask, self.temperature)
         num_rows, num_cols = _real_counts(row_mask, col_mask, scores.dtype)
         mass = torch.minimum(num_rows, num_cols)
@@ -474,6 +502,7 @@ class StrictDS(_SinkhornFormulation):
         return assignment_nll(assignment, gt_col, gt_row, unmatched_rows=False, unmatched_cols=False)
 
 
+@AXES["formulation"].register("partial_ds")
 class PartialDS(_SinkhornFormulation):
     """Partial doubly stochastic: row and column sums <= 1, a learned total mass, no dustbin
     (:func:`log_partial_sinkhorn`).
@@ -505,7 +534,9 @@ class PartialDS(_SinkhornFormulation):
             raise ValueError(f"init_mass must be in (0, 1), got {init_mass}")
         self.mass_logit = nn.Parameter(torch.tensor(math.log(init_mass / (1 - init_mass))))
 
-    def forward(self, scores: Tensor, row_mask: Tensor, col_mask: Tensor) -> FineAssignment:
+    def forward(
+        self, scores: Tensor, row_mask: Tensor, col_mask: Tensor, pair_seeds: Tensor | None = None
+    ) -> FineAssignment:
         num_rows, num_cols = _real_counts(row_mask, col_mask, scores.dtype)
         log_capacity = _safe_log(torch.minimum(num_rows, num_cols))  # (P,)
         log_mass = F.logsigmoid(self.mass_logit.to(scores.dtype)) + log_capacity
@@ -526,6 +557,7 @@ class PartialDS(_SinkhornFormulation):
         return f"{super().extra_repr()}, mass={torch.sigmoid(self.mass_logit.detach()).item():.3g}"
 
 
+@AXES["formulation"].register("partial_ds_dustbin")
 class PartialDSDustbin(_SinkhornFormulation):
     """SuperGlue-style optimal transport with a learnable dustbin score alpha for the extra row and column.
 
@@ -549,7 +581,9 @@ class PartialDSDustbin(_SinkhornFormulation):
         super().__init__(iterations, temperature)
         self.alpha = nn.Parameter(torch.tensor(float(init_alpha)))
 
-    def forward(self, scores: Tensor, row_mask: Tensor, col_mask: Tensor) -> FineAssignment:
+    def forward(
+        self, scores: Tensor, row_mask: Tensor, col_mask: Tensor, pair_seeds: Tensor | None = None
+    ) -> FineAssignment:
         m, n = scores.shape[1:]
         neg = large_negative(scores.dtype)
         alpha = self.alpha.to(scores.dtype)
@@ -578,30 +612,47 @@ class PartialDSDustbin(_SinkhornFormulation):
         return f"{super().extra_repr()}, alpha={self.alpha.detach().item():.3g}"
 
 
+@AXES["formulation"].register("random")
 class RandomAssignment(FineFormulation):
-    """Chance at the fine level: each real row takes one uniformly random real column, weight 1.
+    """Chance at the fine level: each real row takes one uniformly random real column.
 
     Each chosen entry's weight is a second uniform draw in (0, 1], so a cap on the correspondences per sample
     (``max_correspondences``) keeps a random subset; its ``scores`` are these weights too, so a cap that ranks
-    by score keeps a random subset as well: nothing learned ranks chance's matches. The draws come from a CPU generator seeded with
-    ``seed + call index``, so a run is reproducible. Loss: 0 (nothing to learn).
+    by score keeps a random subset as well: nothing learned ranks chance's matches. The patch pairs of one
+    image / cloud pair draw from a CPU generator seeded with ``(seed, pair seed)``, so chance on a pair is the
+    same whatever batch it comes in; without pair seeds, every call draws from ``seed`` alone. Loss: 0
+    (nothing to learn).
     """
 
     def __init__(self, seed: int = 0) -> None:
         super().__init__()
         self.seed = seed
-        self._calls = 0
 
-    def forward(self, scores: Tensor, row_mask: Tensor, col_mask: Tensor) -> FineAssignment:
-        generator = torch.Generator().manual_seed(self.seed + self._calls)
-        self._calls += 1
+    def _draws(self, shape: tuple[int, ...], pair_seeds: Tensor | None, dtype: torch.dtype) -> tuple[Tensor, Tensor]:
+        """(P, m, n) column noise and (P, m) confidences, drawn per image / cloud pair."""
+        if pair_seeds is None:
+            generator = torch.Generator().manual_seed(self.seed)
+            return torch.rand(shape, generator=generator, dtype=dtype), 1 - torch.rand(shape[:2], generator=generator, dtype=dtype)
+        noise = torch.empty(shape, dtype=dtype)
+        confidence = torch.empty(shape[:2], dtype=dtype)
+        seeds = pair_seeds.cpu()
+        for key in torch.unique(seeds).tolist():
+            rows = torch.nonzero(seeds == key).squeeze(1)
+            generator = torch.Generator().manual_seed(self.seed * 2**32 + int(key))
+            noise[rows] = torch.rand((len(rows), *shape[1:]), generator=generator, dtype=dtype)
+            confidence[rows] = 1 - torch.rand((len(rows), shape[1]), generator=generator, dtype=dtype)
+        return noise, confidence
+
+    def forward(
+        self, scores: Tensor, row_mask: Tensor, col_mask: Tensor, pair_seeds: Tensor | None = None
+    ) -> FineAssignment:
         entry = row_mask[:, :, None] & col_mask[:, None, :]
-        noise = torch.rand(scores.shape, generator=generator, dtype=scores.dtype).to(scores.device)
+        noise, confidence = self._draws(tuple(scores.shape), pair_seeds, scores.dtype)
+        noise, confidence = noise.to(scores.device), confidence.to(scores.device)
         selected = torch.zeros_like(entry)
         if scores.shape[2] > 0:
             selected.scatter_(2, torch.where(entry, noise, -1.0).argmax(2, keepdim=True), True)
         selected &= entry
-        confidence = 1 - torch.rand(scores.shape[:2], generator=generator, dtype=scores.dtype).to(scores.device)
         weights = selected * confidence[:, :, None]
         return _assemble_hard(selected, weights, row_mask, col_mask, weights)
 

@@ -32,6 +32,8 @@ __all__ = [
     "network_to_original",
     "fine_pixel_geometry",
     "patch_overlaps",
+    "local_correspondence_mask",
+    "ground_truth_from_mask",
     "local_ground_truth",
     "pixel_point_correspondences",
 ]
@@ -245,6 +247,72 @@ def patch_overlaps(
 
 
 @torch.no_grad()
+def local_correspondence_mask(
+    pixels: Tensor,
+    pixel_points: Tensor,
+    pixel_valid: Tensor,
+    points: Tensor,
+    points_projected: Tensor,
+    point_mask: Tensor,
+    distance_3d: float = 0.0375,
+    distance_2d: float = 8.0,
+) -> tuple[Tensor, Tensor]:
+    """Which pixel-point entries of each patch pair correspond under the GT pose.
+
+    An entry (i, j) corresponds when pixel i (lifted with the query depth) lies within ``distance_3d`` of
+    point j in 3D and point j projects within ``distance_2d`` of pixel i. A patch pair with any such entry
+    is a correct pair by the reference PIR definition (2D3D-MATR's 7-Scenes ``utils.py``: the nearest
+    neighbour is searched inside the candidate pair, not over the whole image or cloud).
+
+    Args:
+        pixels: (P, m, 2) original-resolution fine pixels.
+        pixel_points: (P, m, 3) the pixels lifted into the cloud frame.
+        pixel_valid: (P, m) pixels with valid depth.
+        points: (P, n, 3) patch points.
+        points_projected: (P, n, 2) the points projected with the GT pose.
+        point_mask: (P, n) real patch points.
+
+    Returns:
+        mask: (P, m, n) corresponding entries.
+        dist_3d: (P, m, n) their 3D distances (metres).
+    """
+    dist_3d = torch.cdist(pixel_points, points)
+    dist_2d = torch.cdist(pixels, points_projected)
+    mask = (dist_3d < distance_3d) & (dist_2d < distance_2d) & pixel_valid[:, :, None] & point_mask[:, None, :]
+    return mask, dist_3d
+
+
+@torch.no_grad()
+def ground_truth_from_mask(mask: Tensor, dist_3d: Tensor, mutual: bool = False) -> tuple[Tensor, Tensor]:
+    """Nearest corresponding neighbours of a :func:`local_correspondence_mask`: each row's GT column is its
+    nearest corresponding point, each column's GT row its nearest corresponding pixel (3D distance).
+
+    Args:
+        mask: (P, m, n) corresponding entries.
+        dist_3d: (P, m, n) 3D distances.
+        mutual: keep only mutual nearest neighbours.
+
+    Returns:
+        gt_col: (P, m) the GT column of each row, n for none.
+        gt_row: (P, n) the GT row of each column, m for none.
+    """
+    num_rows, num_cols = mask.shape[1:]
+    dist = torch.where(mask, dist_3d, torch.full_like(dist_3d, float("inf")))
+    best_col = dist.argmin(dim=2)
+    best_row = dist.argmin(dim=1)
+    has_col = torch.isfinite(dist.min(dim=2).values)
+    has_row = torch.isfinite(dist.min(dim=1).values)
+    if mutual:
+        rows = torch.arange(num_rows, device=mask.device)[None].expand_as(best_col)
+        has_col = has_col & (best_row.gather(1, best_col) == rows)
+        cols = torch.arange(num_cols, device=mask.device)[None].expand_as(best_row)
+        has_row = has_row & (best_col.gather(1, best_row) == cols)
+    gt_col = torch.where(has_col, best_col, torch.full_like(best_col, num_cols))
+    gt_row = torch.where(has_row, best_row, torch.full_like(best_row, num_rows))
+    return gt_col, gt_row
+
+
+@torch.no_grad()
 def local_ground_truth(
     pixels: Tensor,
     pixel_points: Tensor,
@@ -264,36 +332,16 @@ def local_ground_truth(
     mutual nearest neighbours count (one-to-one, as SuperGlue's keypoints), which labels the neighbours of
     a matched pixel unmatched although their point lies within the thresholds.
 
-    Args:
-        pixels: (P, m, 2) original-resolution fine pixels.
-        pixel_points: (P, m, 3) the pixels lifted into the cloud frame.
-        pixel_valid: (P, m) pixels with valid depth.
-        points: (P, n, 3) patch points.
-        points_projected: (P, n, 2) the points projected with the GT pose.
-        point_mask: (P, n) real patch points.
-        mutual: keep only mutual nearest neighbours.
+    Args: as :func:`local_correspondence_mask`, and ``mutual`` as :func:`ground_truth_from_mask`.
 
     Returns:
         gt_col: (P, m) the GT column of each row, n for none.
         gt_row: (P, n) the GT row of each column, m for none.
     """
-    num_rows, num_cols = pixels.shape[1], points.shape[1]
-    dist_3d = torch.cdist(pixel_points, points)
-    dist_2d = torch.cdist(pixels, points_projected)
-    ok = (dist_3d < distance_3d) & (dist_2d < distance_2d) & pixel_valid[:, :, None] & point_mask[:, None, :]
-    dist = torch.where(ok, dist_3d, torch.full_like(dist_3d, float("inf")))
-    best_col = dist.argmin(dim=2)
-    best_row = dist.argmin(dim=1)
-    has_col = torch.isfinite(dist.min(dim=2).values)
-    has_row = torch.isfinite(dist.min(dim=1).values)
-    if mutual:
-        rows = torch.arange(num_rows, device=pixels.device)[None].expand_as(best_col)
-        has_col = has_col & (best_row.gather(1, best_col) == rows)
-        cols = torch.arange(num_cols, device=pixels.device)[None].expand_as(best_row)
-        has_row = has_row & (best_col.gather(1, best_row) == cols)
-    gt_col = torch.where(has_col, best_col, torch.full_like(best_col, num_cols))
-    gt_row = torch.where(has_row, best_row, torch.full_like(best_row, num_rows))
-    return gt_col, gt_row
+    mask, dist_3d = local_correspondence_mask(
+        pixels, pixel_points, pixel_valid, points, points_projected, point_mask, distance_3d, distance_2d
+    )
+    return ground_truth_from_mask(mask, dist_3d, mutual)
 
 
 @torch.no_grad()

@@ -1,13 +1,7 @@
 # Partial doubly stochastic: row and column marginals <= 1, a learned total mass, no dustbin.
-defaults:
-  - /model/coarse@coarse: default
-  - /model/extraction@_here_: default
-  - _self_
-
-_target_: dmm_align.models.matching.matchers.PartialDSMatching
+_target_: dmm_align.models.matching.formulations.PartialDS
 iterations: 100
 # fixed divisor of the fine scores before Sinkhorn (< 1 sharpens)
 temperature: 1.0
-extraction_threshold: 0.1
 # initial learned fraction of the pair's largest matching, min(pixels, points), that its plan transports
 init_mass: 0.5

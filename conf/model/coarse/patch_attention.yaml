@@ -1,4 +1,4 @@
-# Coarse patch matching shared by every coarse-to-fine formulation.
+# Coarse patch matching: patch tokens and point nodes, 3 x (self, cross) attention, mutual top-k pairs.
 _target_: dmm_align.models.matching.coarse.CoarseMatching
 img_dim: ${scale.feature_dim_c}
 # KPConv-FPN's coarsest width: init_dim * 2^num_stages
@@ -16,3 +16,7 @@ fallback_pairs: 96
 max_train_pairs: 128
 # GT patch pairs sampled for the fine stage need an overlap ratio above this
 train_min_overlap: 0.0
+# a fine pixel and a fine point correspond within these (the protocol's)
+distance_3d: ${protocol.patch_3d_m}
+distance_2d: ${protocol.patch_2d_px}
+max_depth: ${protocol.max_depth_m}

@@ -1,2 +1,0 @@
-# The stage is absent: its input passes through unchanged.
-_target_: dmm_align.models.identity.NoDistillation

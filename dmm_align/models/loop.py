@@ -1,0 +1,72 @@
+"""The loop's geometry stage and the record of one loop round.
+
+A round reads the local assignment, extracts correspondences, turns them into a pose with the hinge and
+renders that pose's geometric state, which the next round's refinement and the teacher read.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from dmm_align.geometry.state import geometric_state
+from dmm_align.models.base import Geometry, HingeOutput
+from dmm_align.models.matching.fine import LocalAssignment
+from dmm_align.registry import AXES
+from dmm_align.types import Correspondences, GeometricState, PairBatch
+
+__all__ = ["LoopRound", "ZBufferGeometry"]
+
+
+@dataclass(frozen=True)
+class LoopRound:
+    """One round of the loop.
+
+    Attributes:
+        index: 0 for the open-loop round, 1..L for the refinement rounds.
+        assignment: the local assignment the round extracted from (None without a fine stage).
+        correspondences: the extracted correspondences.
+        hinge: the hinge's output (its correspondences are the round's final ones).
+        state: the geometric state of the hinge's pose (None when no later stage reads it).
+    """
+
+    index: int
+    assignment: LocalAssignment | None
+    correspondences: Correspondences
+    hinge: HingeOutput
+    state: GeometricState | None
+
+
+@AXES["geometry"].register("zbuffer")
+class ZBufferGeometry(Geometry):
+    """The geometric state of a pose (:func:`dmm_align.geometry.state.geometric_state`): the z-buffer of the
+    projected cloud, and per candidate of the local assignment its reprojection residual, depth, front gap,
+    visibility, and each pixel's confidence.
+
+    Args:
+        front_tolerance: a point within this depth (metres) of the z-buffer at its projection lies on the
+            front surface (visible).
+    """
+
+    def __init__(self, front_tolerance: float = 0.05) -> None:
+        super().__init__()
+        if front_tolerance < 0:
+            raise ValueError(f"front_tolerance must be >= 0, got {front_tolerance}")
+        self.front_tolerance = front_tolerance
+
+    def forward(self, transform: Tensor, batch: PairBatch, assignment: LocalAssignment | None) -> GeometricState:
+        if assignment is None:
+            dtype, device = batch.points.dtype, batch.points.device
+            candidate_points = torch.zeros(0, 0, 0, 3, dtype=dtype, device=device)
+            candidate_pixels = torch.zeros(0, 0, 2, dtype=dtype, device=device)
+            pair_batch = torch.zeros(0, dtype=torch.long, device=device)
+            dustbin = torch.zeros(0, 0, dtype=dtype, device=device)
+        else:
+            candidate_points, candidate_pixels = assignment.candidate_points, assignment.pixels
+            pair_batch, dustbin = assignment.pair_batch, assignment.dustbin
+        return geometric_state(
+            transform, batch.points, batch.lengths, batch.intrinsics, batch.original_size,
+            candidate_points, candidate_pixels, pair_batch, dustbin, front_tolerance=self.front_tolerance,
+        )

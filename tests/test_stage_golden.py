@@ -1,0 +1,119 @@
+"""The staged step reproduces the matcher presets' outputs of the commit before it (b2c118d).
+
+``tests/fixtures/golden/stages_b2c118d.pt`` holds, for each Table 4 preset (and the 2D3D-MATR-style baseline)
+under three extraction settings, the version-1 model config, its initial weights and its outputs on
+:func:`stage_inputs.two_plane_batch`, written by ``make_golden_pre.py`` with that commit's code. Here each is
+migrated to the current layout (:mod:`dmm_align.checkpoints`) and rebuilt, and its outputs must agree within
+1e-6. PIR's patch-pair labels changed definition on purpose (in-pair search) and are checked apart.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import torch
+from hydra.utils import instantiate
+from omegaconf import OmegaConf
+
+from dmm_align.checkpoints import migrate_config, migrate_state_dict
+from dmm_align.tasks import load_model_from_checkpoint
+from stage_inputs import two_plane_batch
+
+GOLDEN = Path(__file__).parent / "fixtures" / "golden"
+ATOL = 1e-6
+
+
+@pytest.fixture(scope="module")
+def golden() -> dict:
+    return torch.load(GOLDEN / "stages_b2c118d.pt", weights_only=True)
+
+
+def _records() -> list[str]:
+    return sorted(torch.load(GOLDEN / "stages_b2c118d.pt", weights_only=True)["records"])
+
+
+def _model(golden: dict, key: str):
+    record = golden["records"][key]
+    config = migrate_config({"model": record["model_config"]}, version=1)
+    model = instantiate(OmegaConf.create(config).model, _convert_="partial")
+    weights = migrate_state_dict(golden["weights"][key.split("/")[0]], version=1)
+    result = model.load_state_dict(weights, strict=True)
+    assert not result.missing_keys and not result.unexpected_keys
+    return model, record
+
+
+def _assert_close(actual: torch.Tensor, expected: torch.Tensor, name: str) -> None:
+    assert actual.shape == expected.shape, f"{name}: shape {tuple(actual.shape)} != {tuple(expected.shape)}"
+    if expected.dtype.is_floating_point:
+        torch.testing.assert_close(actual.to(expected.dtype), expected, atol=ATOL, rtol=0, msg=name)
+    else:
+        assert torch.equal(actual.to(expected.dtype), expected), name
+
+
+def _assert_correspondences(actual, expected: dict) -> None:
+    for name in ("pixels", "points", "weights", "batch_index"):
+        _assert_close(getattr(actual, name).detach(), expected[name], name)
+
+
+def _assert_pairs(actual, expected: dict, coarse_pairs) -> None:
+    _assert_close(actual.img_patch_index, expected["img_patch"], "img_patch")
+    _assert_close(actual.pcd_node_index, expected["node"], "node")
+    _assert_close(actual.batch_index, expected["batch"], "batch")
+    # the coarse GT membership (PIR's old definition) is unchanged; PIR itself reads the in-pair labels
+    _assert_close(coarse_pairs.is_inlier, expected["is_inlier_global"], "is_inlier_global")
+
+
+@pytest.mark.parametrize("key", _records())
+def test_inference_outputs_match_the_previous_commit(golden: dict, key: str) -> None:
+    model, record = _model(golden, key)
+    batch = two_plane_batch(96, 128)
+    model.eval()
+    with torch.no_grad():
+        feats = model.encode(batch)
+        coarse = model.coarse(batch, feats)
+        assignment = model.fine(batch, feats, coarse)
+        correspondences = model.extraction(assignment, batch)
+    expected = record["eval"]
+    _assert_correspondences(correspondences, expected["correspondences"])
+    _assert_pairs(assignment.patch_pairs, expected["patch_pairs"], coarse.pairs)
+    for name, value in expected["diagnostics"].items():
+        _assert_close(assignment.diagnostics[name], value, name)
+    if "fine" in expected:
+        fine = expected["fine"]
+        for name in ("topk_index", "topk_logits", "topk_weights", "gt_col", "gt_row"):
+            _assert_close(getattr(assignment, name), fine[name], name)
+        _assert_close(assignment.dustbin, fine["dustbin"], "dustbin")
+
+
+@pytest.mark.parametrize("key", _records())
+def test_training_step_matches_the_previous_commit(golden: dict, key: str) -> None:
+    model, record = _model(golden, key)
+    batch = two_plane_batch(96, 128)
+    model.train()
+    torch.manual_seed(1)
+    step = model.model_step(batch, "train")
+    expected = record["train"]
+    assert set(step.loss_terms) == set(expected["losses"])
+    for name, value in expected["losses"].items():
+        _assert_close(step.loss_terms[name].detach(), value, name)
+    _assert_close(step.loss.detach(), expected["loss"], "loss")
+    _assert_pairs(step.patch_pairs, expected["patch_pairs"], step.coarse.pairs)
+    if "correspondences" in expected:
+        _assert_correspondences(step.correspondences, expected["correspondences"])
+
+
+def test_a_checkpoint_of_the_previous_commit_loads_and_matches() -> None:
+    """A Lightning checkpoint written before the staged layout (config version 1) loads through the safe
+    loader and matches what that commit's model matched."""
+    model = load_model_from_checkpoint(GOLDEN / "partial_ds_dustbin_b2c118d.ckpt").eval()
+    expected = torch.load(GOLDEN / "partial_ds_dustbin_b2c118d.outputs.pt", weights_only=True)
+    batch = two_plane_batch(96, 128)
+    with torch.no_grad():
+        feats = model.encode(batch)
+        coarse = model.coarse(batch, feats)
+        assignment = model.fine(batch, feats, coarse)
+        correspondences = model.extraction(assignment, batch)
+    _assert_correspondences(correspondences, expected["correspondences"])
+    _assert_pairs(assignment.patch_pairs, expected["patch_pairs"], coarse.pairs)
+    assert model.run_config["model"]["fine"]["formulation"]["_target_"].endswith("PartialDSDustbin")
