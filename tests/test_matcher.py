@@ -21,7 +21,8 @@ from dmm_align.models.matching.losses import correspondence_circle_loss
 from dmm_align.models.matching.patches import (
     fine_pixel_geometry,
     image_patches,
-    local_ground_truth,
+    ground_truth_from_mask,
+    local_correspondence_mask,
     network_to_original,
     pixel_point_correspondences,
 )
@@ -93,10 +94,11 @@ def test_local_ground_truth_is_nearest_and_thresholded(mutual: bool) -> None:
     points = torch.tensor([[[0.0, 0, 2.01], [0.11, 0, 2], [0.105, 0, 2]]])
     pixels = torch.tensor([[[10.0, 10], [40, 10], [200, 10]]])
     projected = torch.tensor([[[10.0, 10], [41, 10], [40, 10]]])
-    gt_col, gt_row = local_ground_truth(
-        pixels, pixel_points, torch.ones(1, 3, dtype=torch.bool), points, projected,
-        torch.ones(1, 3, dtype=torch.bool), mutual=mutual,
+    mask, dist_3d = local_correspondence_mask(
+        pixels, pixel_points, torch.ones(1, 3, dtype=torch.bool), points, projected, torch.ones(1, 3, dtype=torch.bool)
     )
+    assert mask.flatten(1).any(1).item()  # the pair has a corresponding entry: a correct pair for PIR
+    gt_col, gt_row = ground_truth_from_mask(mask, dist_3d, mutual=mutual)
     assert gt_col.tolist() == [[0, 2, 3]]  # row 2 is too far: dustbin (n = 3)
     # column 1's nearest pixel is row 1, whose nearest point is column 2: matched unless mutual is required
     assert gt_row.tolist() == ([[0, 3, 1]] if mutual else [[0, 1, 1]])

@@ -34,7 +34,6 @@ __all__ = [
     "patch_overlaps",
     "local_correspondence_mask",
     "ground_truth_from_mask",
-    "local_ground_truth",
     "pixel_point_correspondences",
 ]
 
@@ -284,8 +283,13 @@ def local_correspondence_mask(
 
 @torch.no_grad()
 def ground_truth_from_mask(mask: Tensor, dist_3d: Tensor, mutual: bool = False) -> tuple[Tensor, Tensor]:
-    """Nearest corresponding neighbours of a :func:`local_correspondence_mask`: each row's GT column is its
-    nearest corresponding point, each column's GT row its nearest corresponding pixel (3D distance).
+    """GT assignment inside each patch pair from a :func:`local_correspondence_mask`: each row's GT column is
+    its nearest corresponding point, each column's GT row its nearest corresponding pixel (3D distance).
+
+    Fine pixels are denser than points (at the ``cpu`` scale about three pixels per point spacing), so
+    several rows can share a column; with ``mutual`` only mutual nearest neighbours count (one-to-one, as
+    SuperGlue's keypoints), which labels the neighbours of a matched pixel unmatched although their point
+    lies within the thresholds.
 
     Args:
         mask: (P, m, n) corresponding entries.
@@ -310,38 +314,6 @@ def ground_truth_from_mask(mask: Tensor, dist_3d: Tensor, mutual: bool = False) 
     gt_col = torch.where(has_col, best_col, torch.full_like(best_col, num_cols))
     gt_row = torch.where(has_row, best_row, torch.full_like(best_row, num_rows))
     return gt_col, gt_row
-
-
-@torch.no_grad()
-def local_ground_truth(
-    pixels: Tensor,
-    pixel_points: Tensor,
-    pixel_valid: Tensor,
-    points: Tensor,
-    points_projected: Tensor,
-    point_mask: Tensor,
-    distance_3d: float = 0.0375,
-    distance_2d: float = 8.0,
-    mutual: bool = False,
-) -> tuple[Tensor, Tensor]:
-    """GT assignment inside each patch pair: nearest neighbours within the thresholds.
-
-    Each row's GT column is its nearest patch point within ``distance_3d`` in 3D and ``distance_2d`` in the
-    image, each column's GT row its nearest such pixel. Fine pixels are denser than points (at the ``cpu``
-    scale about three pixels per point spacing), so several rows can share a column; with ``mutual`` only
-    mutual nearest neighbours count (one-to-one, as SuperGlue's keypoints), which labels the neighbours of
-    a matched pixel unmatched although their point lies within the thresholds.
-
-    Args: as :func:`local_correspondence_mask`, and ``mutual`` as :func:`ground_truth_from_mask`.
-
-    Returns:
-        gt_col: (P, m) the GT column of each row, n for none.
-        gt_row: (P, n) the GT row of each column, m for none.
-    """
-    mask, dist_3d = local_correspondence_mask(
-        pixels, pixel_points, pixel_valid, points, points_projected, point_mask, distance_3d, distance_2d
-    )
-    return ground_truth_from_mask(mask, dist_3d, mutual)
 
 
 @torch.no_grad()

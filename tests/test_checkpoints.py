@@ -1,0 +1,57 @@
+"""Checkpoints are read without running code from them, and bad files are clear errors naming the file."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import torch
+
+from dmm_align.checkpoints import CONFIG_VERSION, checkpoint_version, migrate_config, read_checkpoint
+
+FIXTURE = Path(__file__).parent / "fixtures" / "golden" / "partial_ds_dustbin_b2c118d.ckpt"
+
+
+class _RunsCode:
+    """Unpickling this object would call ``Path.touch`` on the marker (code from the file)."""
+
+    def __init__(self, marker: Path) -> None:
+        self.marker = marker
+
+    def __reduce__(self):
+        return (Path.touch, (self.marker,))
+
+
+def test_a_lightning_checkpoint_reads_as_plain_values() -> None:
+    checkpoint = read_checkpoint(FIXTURE)
+    assert checkpoint_version(checkpoint) == 1 and "state_dict" in checkpoint and "dmm_align_config" in checkpoint
+
+
+def test_a_missing_checkpoint_names_the_file(tmp_path: Path) -> None:
+    with pytest.raises(FileNotFoundError, match="nope.ckpt: checkpoint not found"):
+        read_checkpoint(tmp_path / "nope.ckpt")
+
+
+@pytest.mark.parametrize("content", ["random", "truncated"])
+def test_an_unreadable_checkpoint_names_the_file(tmp_path: Path, content: str) -> None:
+    path = tmp_path / f"{content}.ckpt"
+    data = FIXTURE.read_bytes()
+    path.write_bytes(data[: len(data) // 2] if content == "truncated" else torch.randint(0, 256, (4096,), dtype=torch.uint8).numpy().tobytes())
+    with pytest.raises(ValueError, match=f"{content}.ckpt: not a readable checkpoint"):
+        read_checkpoint(path)
+
+
+def test_a_crafted_checkpoint_runs_no_code(tmp_path: Path) -> None:
+    marker = tmp_path / "ran"
+    path = tmp_path / "crafted.ckpt"
+    torch.save({"state_dict": {}, "payload": _RunsCode(marker)}, path)
+    with pytest.raises(ValueError, match="crafted.ckpt: the checkpoint holds objects other than tensors"):
+        read_checkpoint(path)
+    assert not marker.exists()
+
+
+def test_migration_refuses_what_it_does_not_know() -> None:
+    with pytest.raises(ValueError, match="newer than this dmm-align"):
+        migrate_config({"model": {}}, CONFIG_VERSION + 1)
+    with pytest.raises(ValueError, match="not a matcher of config layout version 1"):
+        migrate_config({"model": {"matching": {"_target_": "somewhere.Else"}}}, 1)
