@@ -374,7 +374,7 @@ def with_coarse(model: Any, coarse: Any) -> Any:
         image_backbone=model.image_backbone, point_backbone=model.point_backbone, coarse=coarse,
         fine=model.fine, extraction=model.extraction, refinement=model.refinement, hinge=model.hinge,
         geometry=model.geometry, teacher=model.teacher, pose_solver=model.pose_solver,
-        loop_iterations=model.loop_iterations, loss_weights=model.loss_weights,
+        loop=model.loop, loss_weights=model.loss_weights,
         optimizer=model.optimizer_factory, scheduler=model.scheduler_factory,
         val_ransac_iterations=model.val_ransac_iterations, calibrate_neighbors=model.calibrate_neighbors,
         name=model.preset_name,

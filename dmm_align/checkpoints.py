@@ -8,7 +8,7 @@ loading a file never runs code from it. Each checkpoint carries the resolved run
   extraction rule (``CoarseToFineMatching`` and its subclasses, ``OracleMatching``, ``RandomMatching``),
   and ``model.distillation`` the teacher;
 - version 2: the staged axes ``coarse``, ``fine`` (with its ``formulation``), ``extraction``, ``geometry``,
-  ``teacher`` and ``loop_iterations``.
+  ``teacher`` and ``loop``.
 
 :func:`migrate_config` and :func:`migrate_state_dict` turn a version-1 checkpoint into version 2 with the
 same numbers.
@@ -134,7 +134,7 @@ def _model_v1_to_v2(model: dict[str, Any]) -> dict[str, Any]:
     model.setdefault("refinement", {"_target_": f"{_PKG}.identity.NoRefinement"})
     model.setdefault("hinge", {"_target_": f"{_PKG}.identity.NoHinge"})
     model["geometry"] = {"_target_": f"{_PKG}.loop.ZBufferGeometry"}
-    model["loop_iterations"] = 0
+    model["loop"] = {"_target_": f"{_PKG}.loop.LoopSettings", "iterations": 0}
     target = matching["_target_"]
     if target == f"{_PKG}.oracle.OracleMatching":
         model.update(_featureless(matching, f"{_PKG}.oracle.OracleExtraction"))

@@ -58,7 +58,7 @@ def test_training_step_solves_no_pose_when_nothing_reads_it() -> None:
 
 @pytest.mark.parametrize("iterations", [0, 2])
 def test_a_batch_without_ground_truth_runs_every_stage(iterations: int) -> None:
-    model = _model("partial_ds_dustbin", f"model.loop_iterations={iterations}", "model.extraction.reject_dustbin_rows=false")
+    model = _model("partial_ds_dustbin", f"model.loop.iterations={iterations}", "model.extraction.reject_dustbin_rows=false")
     out = _step(model, batch=two_plane_batch().without_ground_truth())
     assert out.coarse.ground_truth is None and out.assignment.gt_col is None and out.assignment.gt_row is None
     assert out.patch_pairs is not None and out.patch_pairs.is_inlier is None
@@ -74,7 +74,7 @@ def test_training_without_ground_truth_is_a_clear_error() -> None:
 @pytest.mark.parametrize("iterations", [0, 1, 2])
 def test_loop_rounds_recompute_the_pose(iterations: int) -> None:
     """Round r < L solves its pose from its own correspondences and renders its state; refinement runs L times."""
-    model = _model("matr_baseline", f"model.loop_iterations={iterations}",
+    model = _model("matr_baseline", f"model.loop.iterations={iterations}",
                    "model.refinement._target_=stand_ins.SecondCandidateRefinement")
     out = _step(model)
     assert [r.index for r in out.rounds] == list(range(iterations + 1))
@@ -105,9 +105,9 @@ STAND_INS = {
     "fine": ("NegatedLocalMatching", []),
     "fine.formulation": ("ReversedStrictDS", []),
     "extraction": ("FirstSampleExtraction", []),
-    "refinement": ("SecondCandidateRefinement", ["model.loop_iterations=1"]),
+    "refinement": ("SecondCandidateRefinement", ["model.loop.iterations=1"]),
     "hinge": ("ShiftedPixelsHinge", []),
-    "geometry": ("ZeroConfidenceGeometry", ["model.loop_iterations=1"]),
+    "geometry": ("ZeroConfidenceGeometry", ["model.loop.iterations=1"]),
     "teacher": ("FeatureNormTeacher", ["+model.loss_weights.stand_in=1.0"]),
     "pose_solver": ("IdentityPoseSolver", []),
 }

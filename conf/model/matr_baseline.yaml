@@ -16,8 +16,10 @@ defaults:
 
 _target_: dmm_align.models.module.RegistrationModule
 name: matr_baseline
-# refinement rounds of the loop (0: open loop, the refinement never runs)
-loop_iterations: 0
+loop:
+  _target_: dmm_align.models.loop.LoopSettings
+  # refinement rounds after round 0 (0: open loop, the refinement never runs)
+  iterations: 0
 fine:
   # 2D3D-MATR's own fine loss: a circle loss over 256 GT correspondences sampled across the whole pair
   # (term fine_desc), beside the per-patch-pair circle loss of the formulation (term fine)

@@ -15,7 +15,9 @@ defaults:
 
 _target_: dmm_align.models.module.RegistrationModule
 name: oracle
-loop_iterations: 0
+loop:
+  _target_: dmm_align.models.loop.LoopSettings
+  iterations: 0
 loss_weights: {}
 optimizer: null
 scheduler: null

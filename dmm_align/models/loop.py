@@ -17,7 +17,22 @@ from dmm_align.models.matching.fine import LocalAssignment
 from dmm_align.registry import AXES
 from dmm_align.types import Correspondences, GeometricState, PairBatch
 
-__all__ = ["LoopRound", "ZBufferGeometry"]
+__all__ = ["LoopSettings", "LoopRound", "ZBufferGeometry"]
+
+
+@dataclass(frozen=True)
+class LoopSettings:
+    """How the loop runs (``model.loop``).
+
+    Attributes:
+        iterations: L, the refinement rounds after round 0 (0: open loop, the refinement never runs).
+    """
+
+    iterations: int = 0
+
+    def __post_init__(self) -> None:
+        if self.iterations < 0:
+            raise ValueError(f"model.loop.iterations must be >= 0, got {self.iterations}")
 
 
 @dataclass(frozen=True)

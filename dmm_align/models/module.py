@@ -25,7 +25,7 @@ from dmm_align.models.base import (
     TeacherInput,
 )
 from dmm_align.models.features import PairFeatures
-from dmm_align.models.loop import LoopRound
+from dmm_align.models.loop import LoopRound, LoopSettings
 from dmm_align.models.matching.coarse import CoarseMatches
 from dmm_align.models.matching.fine import LocalAssignment
 from dmm_align.models.pose_solvers import PoseSolver
@@ -39,7 +39,7 @@ log = logging.getLogger(__name__)
 
 class RegistrationModule(L.LightningModule):
     """The DMM-Align step as its stages: encode -> coarse -> fine -> the loop (extract -> hinge -> geometry,
-    then refine -> extract -> hinge -> geometry for ``loop_iterations`` rounds) -> teacher (training) ->
+    then refine -> extract -> hinge -> geometry for ``loop.iterations`` rounds) -> teacher (training) ->
     pose (evaluation).
 
     Args:
@@ -52,7 +52,7 @@ class RegistrationModule(L.LightningModule):
         geometry: a pose -> the geometric state.
         teacher: the training-time teacher (losses only; gone at inference).
         pose_solver: the evaluation pose solver (PnP-RANSAC).
-        loop_iterations: L, the refinement rounds (0: open loop, the refinement never runs).
+        loop: the loop's settings; ``loop.iterations`` = L refinement rounds (0: open loop).
         loss_weights: lambda per named loss term; every term a stage emits must have one.
         optimizer: a partial of a torch optimizer (``_partial_: true`` in the config).
         scheduler: a partial of a torch LR scheduler, stepped per epoch.
@@ -74,7 +74,7 @@ class RegistrationModule(L.LightningModule):
         geometry: Geometry,
         teacher: Teacher,
         pose_solver: PoseSolver,
-        loop_iterations: int = 0,
+        loop: LoopSettings | None = None,
         loss_weights: dict[str, float] | None = None,
         optimizer: Callable[..., torch.optim.Optimizer] | None = None,
         scheduler: Callable[..., Any] | None = None,
@@ -83,8 +83,6 @@ class RegistrationModule(L.LightningModule):
         name: str = "model",
     ) -> None:
         super().__init__()
-        if loop_iterations < 0:
-            raise ValueError(f"model.loop_iterations must be >= 0, got {loop_iterations}")
         self.image_backbone = image_backbone
         self.point_backbone = point_backbone
         self.coarse = coarse
@@ -95,7 +93,7 @@ class RegistrationModule(L.LightningModule):
         self.geometry = geometry
         self.teacher = teacher
         self.pose_solver = pose_solver
-        self.loop_iterations = loop_iterations
+        self.loop = loop or LoopSettings()
         self.loss_weights = dict(loss_weights or {})
         self.optimizer_factory = optimizer
         self.scheduler_factory = scheduler
@@ -145,14 +143,14 @@ class RegistrationModule(L.LightningModule):
     def close_loop(
         self, batch: PairBatch, feats: PairFeatures, assignment: LocalAssignment | None, training: bool
     ) -> tuple[LoopRound, ...]:
-        """Stages 4-5: round 0 on the fine assignment, then ``loop_iterations`` refinement rounds, each on the
+        """Stages 4-5: round 0 on the fine assignment, then ``loop.iterations`` refinement rounds, each on the
         previous round's geometric state."""
         teacher_reads_pose = training and self.teacher.needs_state
-        rounds = [self._round(0, batch, feats, assignment, None, self.loop_iterations > 0 or teacher_reads_pose)]
-        for index in range(1, self.loop_iterations + 1):
+        rounds = [self._round(0, batch, feats, assignment, None, self.loop.iterations > 0 or teacher_reads_pose)]
+        for index in range(1, self.loop.iterations + 1):
             with stage_range("refine"):
                 assignment = self.refinement(assignment, rounds[-1].state, batch, feats)
-            needed = index < self.loop_iterations or teacher_reads_pose
+            needed = index < self.loop.iterations or teacher_reads_pose
             rounds.append(self._round(index, batch, feats, assignment, rounds[-1], needed))
         return tuple(rounds)
 
