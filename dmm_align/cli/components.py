@@ -10,12 +10,29 @@ from rich.table import Table
 from dmm_align.paths import CONF_DIR
 from dmm_align.registry import all_axes
 
-__all__ = ["print_components", "config_group_dir"]
+__all__ = ["print_components", "config_group_dir", "selector"]
 
 
 def config_group_dir(axis: str):
     """The config group folder holding an axis's YAML options."""
     return CONF_DIR / "data" if axis == "dataset" else CONF_DIR / "model" / axis
+
+
+# axes whose options sit below another stage's node: the override names the package as well
+_NESTED = {"formulation": "model.fine.formulation"}
+
+
+def selector(axis: str) -> str:
+    """The command-line override that picks an option of ``axis`` (``<option>`` stands for its name).
+
+    Example:
+        >>> selector("hinge"), selector("formulation")
+        ('model/hinge=<option>', 'model/formulation@model.fine.formulation=<option>')
+    """
+    if axis == "dataset":
+        return "data=<option>"
+    package = f"@{_NESTED[axis]}" if axis in _NESTED else ""
+    return f"model/{axis}{package}=<option>"
 
 
 def _summary(cls: type) -> str:
@@ -33,8 +50,7 @@ def print_components(axis: str | None = None) -> int:
     for name, registry in axes.items():
         if axis is not None and name != axis:
             continue
-        group = "data" if name == "dataset" else f"model/{name}"
-        table = Table(title=f"{name}  (select with {group}=<option>)", title_justify="left")
+        table = Table(title=f"{name}  (select with {selector(name)})", title_justify="left")
         table.add_column("option", style="bold")
         table.add_column("class", overflow="fold")
         table.add_column("what it does", overflow="fold")
