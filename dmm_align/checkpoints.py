@@ -25,6 +25,7 @@ from typing import Any
 import torch
 
 __all__ = [
+    "CheckpointError",
     "CONFIG_KEY",
     "CONFIG_VERSION_KEY",
     "CONFIG_VERSION",
@@ -37,6 +38,13 @@ __all__ = [
 CONFIG_KEY = "dmm_align_config"
 CONFIG_VERSION_KEY = "dmm_align_config_version"
 CONFIG_VERSION = 2
+
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that cannot be used: missing, unreadable, unsafe, or not of a model this code builds.
+    The message names the file and the problem."""
+
 
 _PKG = "dmm_align.models"
 _V1_MATCHERS = f"{_PKG}.matching.matchers."
@@ -69,26 +77,25 @@ def read_checkpoint(path: str | Path) -> dict[str, Any]:
     """Loads a checkpoint's tensors and plain values; never runs code stored in the file.
 
     Raises:
-        FileNotFoundError: the file does not exist.
-        ValueError: the file is not a readable checkpoint (truncated, random bytes, not a torch file) or holds
-            objects beyond tensors and plain containers; the message names the file.
+        CheckpointError: the file does not exist, is not a readable checkpoint (truncated, random bytes, not a
+            torch file) or holds objects beyond tensors and plain containers; the message names the file.
     """
     path = Path(path)
     if not path.is_file():
-        raise FileNotFoundError(f"{path}: checkpoint not found")
+        raise CheckpointError(f"{path}: checkpoint not found")
     if not zipfile.is_zipfile(path):  # torch.save writes a zip archive; a cut-off one has no directory
-        raise ValueError(f"{path}: not a readable checkpoint (truncated or not a torch file)")
+        raise CheckpointError(f"{path}: not a readable checkpoint (truncated or not a torch file)")
     try:
         checkpoint = torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as error:
-        raise ValueError(
+        raise CheckpointError(
             f"{path}: the checkpoint holds objects other than tensors and plain values, which dmm-align does not "
             f"load (loading them could run code from the file): {str(error).splitlines()[0]}"
         ) from None
     except (RuntimeError, EOFError, zipfile.BadZipFile, OSError) as error:
-        raise ValueError(f"{path}: not a readable checkpoint (truncated or not a torch file): {error}") from None
+        raise CheckpointError(f"{path}: not a readable checkpoint (truncated or not a torch file): {error}") from None
     if not isinstance(checkpoint, dict):
-        raise ValueError(f"{path}: a checkpoint is a dict, got {type(checkpoint).__name__}")
+        raise CheckpointError(f"{path}: a checkpoint is a dict, got {type(checkpoint).__name__}")
     return checkpoint
 
 
@@ -101,10 +108,10 @@ def migrate_config(config: dict[str, Any], version: int) -> dict[str, Any]:
     """A run config of layout ``version`` in the current layout (a new dict; the input is left as it is).
 
     Raises:
-        ValueError: for a version newer than this code knows, or a version-1 matcher it cannot map.
+        CheckpointError: for a version newer than this code knows, or a version-1 matcher it cannot map.
     """
     if version > CONFIG_VERSION:
-        raise ValueError(f"config layout version {version} is newer than this dmm-align's ({CONFIG_VERSION})")
+        raise CheckpointError(f"config layout version {version} is newer than this dmm-align's ({CONFIG_VERSION})")
     config = copy.deepcopy(config)
     if version == 1 and "model" in config:
         config["model"] = _model_v1_to_v2(config["model"])
@@ -144,7 +151,7 @@ def _model_v1_to_v2(model: dict[str, Any]) -> dict[str, Any]:
         return model
     name = target.removeprefix(_V1_MATCHERS)
     if not target.startswith(_V1_MATCHERS) or name not in _V1_FORMULATIONS:
-        raise ValueError(f"model.matching._target_ {target!r} is not a matcher of config layout version 1")
+        raise CheckpointError(f"model.matching._target_ {target!r} is not a matcher of config layout version 1")
     formulation_target, formulation_keys, default_threshold = _V1_FORMULATIONS[name]
     threshold = matching.get("extraction_threshold", default_threshold)
     formulation = {"_target_": formulation_target, **{k: matching[k] for k in formulation_keys if k in matching}}

@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from dmm_align.checkpoints import CONFIG_VERSION, checkpoint_version, migrate_config, read_checkpoint
+from dmm_align.checkpoints import CONFIG_VERSION, CheckpointError, checkpoint_version, migrate_config, read_checkpoint
 
 FIXTURE = Path(__file__).parent / "fixtures" / "golden" / "partial_ds_dustbin_b2c118d.ckpt"
 
@@ -28,7 +28,7 @@ def test_a_lightning_checkpoint_reads_as_plain_values() -> None:
 
 
 def test_a_missing_checkpoint_names_the_file(tmp_path: Path) -> None:
-    with pytest.raises(FileNotFoundError, match="nope.ckpt: checkpoint not found"):
+    with pytest.raises(CheckpointError, match="nope.ckpt: checkpoint not found"):
         read_checkpoint(tmp_path / "nope.ckpt")
 
 
@@ -37,7 +37,7 @@ def test_an_unreadable_checkpoint_names_the_file(tmp_path: Path, content: str) -
     path = tmp_path / f"{content}.ckpt"
     data = FIXTURE.read_bytes()
     path.write_bytes(data[: len(data) // 2] if content == "truncated" else torch.randint(0, 256, (4096,), dtype=torch.uint8).numpy().tobytes())
-    with pytest.raises(ValueError, match=f"{content}.ckpt: not a readable checkpoint"):
+    with pytest.raises(CheckpointError, match=f"{content}.ckpt: not a readable checkpoint"):
         read_checkpoint(path)
 
 
@@ -45,13 +45,31 @@ def test_a_crafted_checkpoint_runs_no_code(tmp_path: Path) -> None:
     marker = tmp_path / "ran"
     path = tmp_path / "crafted.ckpt"
     torch.save({"state_dict": {}, "payload": _RunsCode(marker)}, path)
-    with pytest.raises(ValueError, match="crafted.ckpt: the checkpoint holds objects other than tensors"):
+    with pytest.raises(CheckpointError, match="crafted.ckpt: the checkpoint holds objects other than tensors"):
         read_checkpoint(path)
     assert not marker.exists()
 
 
 def test_migration_refuses_what_it_does_not_know() -> None:
-    with pytest.raises(ValueError, match="newer than this dmm-align"):
+    with pytest.raises(CheckpointError, match="newer than this dmm-align"):
         migrate_config({"model": {}}, CONFIG_VERSION + 1)
-    with pytest.raises(ValueError, match="not a matcher of config layout version 1"):
+    with pytest.raises(CheckpointError, match="not a matcher of config layout version 1"):
         migrate_config({"model": {"matching": {"_target_": "somewhere.Else"}}}, 1)
+
+
+@pytest.mark.parametrize("content", ["random"])
+def test_eval_of_a_bad_checkpoint_is_one_message_and_exit_code_2(tmp_path: Path, content: str) -> None:
+    import subprocess
+    import sys
+
+    path = tmp_path / f"{content}.ckpt"
+    if content == "random":
+        path.write_bytes(b"\x00not a checkpoint" * 100)
+    result = subprocess.run(
+        [sys.executable, "-m", "dmm_align.cli.main", "eval", f"ckpt_path={path}", "logger=none",
+         f"hydra.run.dir={tmp_path / 'run'}"],
+        capture_output=True, text=True, timeout=300,
+    )
+    output = result.stdout + result.stderr  # Hydra's log handler writes to stdout
+    assert result.returncode == 2, output
+    assert f"{content}.ckpt" in output and "Traceback" not in output

@@ -25,12 +25,13 @@ def _print_summary(summary: dict) -> None:
 
 
 def _run(task: str, cfg: DictConfig) -> float | None:
+    from dmm_align.checkpoints import CheckpointError
     from dmm_align.data.errors import DataError
     from dmm_align.tasks import evaluate, train
 
     try:
         summary = train(cfg) if task == "train" else evaluate(cfg)
-    except DataError as error:
+    except (DataError, CheckpointError) as error:  # bad input: one message naming the file, no traceback
         log.error("%s", error)
         sys.exit(2)
     if summary:
