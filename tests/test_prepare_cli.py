@@ -157,3 +157,22 @@ def test_dataset_config_supplies_defaults(tmp_path: Path, capsys: pytest.Capture
     assert (params["fragment_frames"], params["voxel_size"], params["min_overlap"]) == (2, 0.04, 0.2)
     assert len(index.skipped) == 1 and "skipped 1" in stdout  # on_bad_frame: skip from the config
     np.testing.assert_allclose(index.records("test")[0].intrinsics[0, 0], 150.0)
+
+
+def test_rerun_reads_again_a_frame_changed_since(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """A finished part is reused only while its input files are unchanged: a frame damaged after a
+    prepare fails the next one, and once repaired it passes again."""
+    root = write_sevenscenes_flat(tmp_path / "raw", num_frames=6)
+    out = tmp_path / "out"
+    argv = ["7scenes", "--root", str(root), "--out", str(out), *FAST]
+    assert run(argv, capsys)[0] == 0
+    depth = root / "frame-000001.depth.png"
+    good = depth.read_bytes()
+    bad_depth = _break_truncated_depth(root)
+    code, _, stderr = run(argv, capsys)
+    assert code == 2 and stderr.startswith(f"error: {bad_depth}: PNG file is truncated")
+    depth.write_bytes(good)
+    code, stdout, stderr = run(argv, capsys)
+    assert code == 0, stderr
+    assert "reused" not in stdout  # the repaired frame's part is prepared again
+

@@ -370,9 +370,10 @@ def test_empty_fragment_after_cropping(tmp_path: Path) -> None:
         prepare_pairs("7scenes", SevenScenesReader(), root, tmp_path / "out", params, progress=False)
     assert caught.value.path == root / "frame-000000.depth.png"
     assert not (tmp_path / "out" / "index.json").exists()
-    report = prepare_pairs("7scenes", SevenScenesReader(), root, tmp_path / "out", params, on_bad_frame="skip",
-                           progress=False)
-    assert len(report.skipped) == 2 and report.index.records("test") == []
+    # skipping every fragment leaves no pair: an error that says why, and no index
+    with pytest.raises(DataError, match=r"no pair passed the pair construction \(2 fragment\(s\).*2 bad frame\(s\) skipped"):
+        prepare_pairs("7scenes", SevenScenesReader(), root, tmp_path / "out", params, on_bad_frame="skip", progress=False)
+    assert not (tmp_path / "out" / "index.json").exists()
 
 
 def test_rerun_is_incremental_and_identical(tmp_path: Path) -> None:

@@ -1,7 +1,9 @@
 """``prepare``: builds a pair index from raw RGB-D sequences with the shared pair construction.
 
-Re-running is incremental: each (sequence, frame range) is written to ``parts/`` when done, and a later
-run with the same parameters reuses it, so a killed ``prepare`` resumes where it stopped.
+Re-running is incremental: each (sequence, frame range) is written to ``parts/`` when done, with a
+fingerprint of its input files (size and modification time of every colour and depth image, and the poses),
+and a later run with the same parameters reuses it while the fingerprint holds, so a killed ``prepare``
+resumes where it stopped and a frame repaired or damaged since is read again.
 """
 
 from __future__ import annotations
@@ -217,6 +219,19 @@ def _pairs_of_unit(
     return records
 
 
+def inputs_fingerprint(frames: list[Frame]) -> str:
+    """A fingerprint of a unit's input files: each frame's number, its images' sizes and modification times,
+    and its pose. Reading the files' bytes would cost as much as preparing them again."""
+    digest = hashlib.sha1()
+    for frame in frames:
+        digest.update(str(frame.index).encode())
+        for path in (frame.color_file, frame.depth_file):
+            stat = Path(path).stat()
+            digest.update(f"{path}:{stat.st_size}:{stat.st_mtime_ns}".encode())
+        digest.update(np.ascontiguousarray(frame.pose, dtype=np.float64).tobytes())
+    return digest.hexdigest()
+
+
 def prepare_pairs(
     dataset: str,
     reader: FrameReader,
@@ -243,6 +258,10 @@ def prepare_pairs(
 
     Returns:
         The report; the index is written last, atomically, so a failed run never leaves a partial index.
+
+    Raises:
+        DataError: on a bad frame (``on_bad_frame=error``), or when no pair passes the pair construction (the
+            message says how many fragments and bad frames there were).
     """
     started = time.perf_counter()
     for cache in (_cached_depth, _image_shape, _frame_size):  # files may have changed since the last call
@@ -266,8 +285,9 @@ def prepare_pairs(
         for unit in units:
             part_file = out_dir / "parts" / f"{unit.key(params)}.json"
             frame_numbers = [frame.index for frame in frames_of[unit]]
+            fingerprint = inputs_fingerprint(frames_of[unit])
             part = json.loads(part_file.read_text()) if part_file.is_file() else None
-            if part is not None and part.get("frames") == frame_numbers:
+            if part is not None and part.get("frames") == frame_numbers and part.get("inputs") == fingerprint:
                 records = [PairRecord.from_json(e, raw_root, out_dir, str(part_file)) for e in part["records"]]
                 for item in part.get("skipped", []):  # replayed: raises again under on_bad_frame=error
                     bad_frames.handle(DataError(item["path"], item["problem"]))
@@ -280,12 +300,18 @@ def prepare_pairs(
                 write_json_atomic(
                     part_file,
                     {"unit": unit.sequence.key, "frame_range": unit.frame_range, "frames": frame_numbers,
-                     "records": [r.to_json(raw_root, out_dir) for r in records],
+                     "inputs": fingerprint, "records": [r.to_json(raw_root, out_dir) for r in records],
                      "skipped": [{"path": None if e.path is None else str(e.path), "problem": e.problem}
                                  for e in bad_frames.skipped[first_skip:]]},
                 )
             split_records[unit.split].extend(records)
     skipped = list(dict.fromkeys(str(error) for error in bad_frames.skipped))  # a bad query is met once per fragment
+    if not any(split_records.values()):
+        raise DataError(raw_root, (
+            f"no pair passed the pair construction ({total} fragment(s) in {len(units)} sequence part(s), "
+            f"{len(skipped)} bad frame(s) skipped, minimum overlap {params.min_overlap}); nothing was written "
+            "to the index"
+        ))
     index = PairIndex(dataset, raw_root, out_dir, {"pairs": asdict(params)}, split_records, skipped)
     index.write()
     return PrepareReport(index, time.perf_counter() - started, reused, skipped)
