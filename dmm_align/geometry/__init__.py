@@ -10,6 +10,9 @@ from dmm_align.geometry.camera import (
     scale_intrinsics,
     zbuffer,
 )
+# The solver itself stays ``dmm_align.geometry.dpnp.dpnp``: a package attribute named ``dpnp`` would shadow the
+# submodule (``import dmm_align.geometry.dpnp as m`` and mock.patch paths would then find the function).
+from dmm_align.geometry.dpnp import DPnPFailure, DPnPResult, initial_pose_ransac, reprojection_residuals
 from dmm_align.geometry.se3 import (
     apply_transform,
     compose,
@@ -25,16 +28,20 @@ from dmm_align.geometry.se3 import (
 from dmm_align.geometry.state import geometric_state, zbuffer_batch
 
 __all__ = [
+    "DPnPFailure",
+    "DPnPResult",
     "apply_transform",
     "backproject",
     "compose",
     "depth_to_points",
     "geometric_state",
+    "initial_pose_ransac",
     "inverse_transform",
     "make_transform",
     "pixel_grid",
     "project",
     "random_rigid_transform",
+    "reprojection_residuals",
     "rigidity_error",
     "rotation_error_deg",
     "sample_depth",
