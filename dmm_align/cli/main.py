@@ -20,6 +20,8 @@ Commands:
   eval        evaluate a model or checkpoint (e.g. `dmm-align eval model=oracle data=synthetic`)
   components  list the registered components per axis and their config options
   prepare     build a pair index from raw frames (e.g. `dmm-align prepare 7scenes --root RAW --out DIR`)
+  register    the camera pose of your own image in your own cloud (e.g. `dmm-align register --image IMG
+              --cloud CLOUD.ply --intrinsics K.txt --ckpt MODEL.ckpt`)
 
 `dmm-align train --help` and `dmm-align eval --help` list the config groups and their options.
 Each run writes into its Hydra run folder (move it with hydra.run.dir=...): config.yaml, metrics.json,
@@ -52,6 +54,9 @@ def build_parser() -> argparse.ArgumentParser:
     from dmm_align.cli import prepare
 
     prepare.add_parser(sub)
+    from dmm_align.cli import register
+
+    register.add_parser(sub)
     return parser
 
 
