@@ -459,23 +459,14 @@ def rotation_to_quaternion(rotation: np.ndarray) -> np.ndarray:
 
 def load_registration_model(path: str | Path) -> RegistrationModule:
     """A model from a dmm-align checkpoint; errors (missing, unreadable, foreign file) name the file."""
-    from omegaconf.errors import OmegaConfBaseException
-
+    from dmm_align.checkpoints import CheckpointError
     from dmm_align.tasks import load_model_from_checkpoint
 
     path = Path(path)
-    if not path.is_file():
-        raise DataError(path, "checkpoint not found")
     try:
         return load_model_from_checkpoint(path)
-    except (FileNotFoundError, ValueError, KeyError, TypeError, OmegaConfBaseException) as error:
-        message = error.args[0] if isinstance(error, KeyError) and error.args else str(error)
-        message = str(message).removeprefix(f"{path}: ")
-        raise DataError(path, f"cannot load the checkpoint: {message}") from None
-    except Exception as error:  # hydra.errors.InstantiationException and kin: a config this code cannot build
-        if type(error).__module__.startswith("hydra"):
-            raise DataError(path, f"cannot build the model from the checkpoint's config: {error}") from None
-        raise
+    except CheckpointError as error:
+        raise DataError(path, f"cannot load the checkpoint: {str(error).removeprefix(f'{path}: ')}") from None
 
 
 def resolve_calibration(

@@ -17,12 +17,16 @@ from typing import Any
 import lightning as L
 import torch
 from hydra.utils import instantiate
+from lightning.pytorch.callbacks import ModelCheckpoint
+from lightning.pytorch.utilities.rank_zero import rank_zero_only
 from omegaconf import DictConfig, OmegaConf
 
-from dmm_align.checkpoints import CONFIG_KEY, checkpoint_version, migrate_config, migrate_state_dict, read_checkpoint
+from dmm_align.checkpoints import CONFIG_KEY, CheckpointError, checkpoint_version, migrate_config, migrate_state_dict, read_checkpoint
+from dmm_align.distributed import child_command, in_multirun, needs_own_process, run_job_in_subprocess
 from dmm_align.metrics.callback import RegistrationMetricsCallback
-from dmm_align.metrics.report import write_metrics_json
+from dmm_align.metrics.report import read_metrics_json, write_metrics_json
 from dmm_align.models.module import RegistrationModule
+from dmm_align.resume import AtomicCheckpointIO, RandomStateCallback, continued_loggers, finished_run
 
 __all__ = ["train", "evaluate", "build_model", "load_model_from_checkpoint"]
 
@@ -32,8 +36,9 @@ log = logging.getLogger(__name__)
 @contextmanager
 def _quiet_lightning() -> Iterator[None]:
     """Silences Lightning notes that do not apply here: batches are typed objects moved by the module's own
-    hook; lightning 2.6 calls a torch pytree API that torch 2.13 deprecates; a run resumed from a mid-epoch
-    checkpoint restarts that epoch's shuffled order, which is harmless for i.i.d. pairs."""
+    hook; lightning 2.6 calls a torch pytree API that torch 2.13 deprecates; a resumed mid-epoch run's
+    training loader is resumable (it skips the batches already trained on), which Lightning cannot see when
+    a checkpoint of an older version carries no loader state."""
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", message=".*overridden `transfer_batch_to_device`.*")
         warnings.filterwarnings("ignore", message=".*LeafSpec.*", category=FutureWarning)
@@ -74,15 +79,21 @@ def load_model_from_checkpoint(path: str | Path, fine_chance_seed: int | None = 
     path = Path(path)
     checkpoint = read_checkpoint(path)
     if CONFIG_KEY not in checkpoint:
-        raise KeyError(f"{path}: checkpoint carries no dmm-align config (key {CONFIG_KEY!r}); was it written by dmm-align?")
+        raise CheckpointError(f"{path}: checkpoint carries no dmm-align config (key {CONFIG_KEY!r}); was it written by dmm-align?")
     if "state_dict" not in checkpoint:
-        raise KeyError(f"{path}: checkpoint carries no weights (key 'state_dict')")
+        raise CheckpointError(f"{path}: checkpoint carries no weights (key 'state_dict')")
     version = checkpoint_version(checkpoint)
-    config = migrate_config(checkpoint[CONFIG_KEY], version)
+    try:
+        config = migrate_config(checkpoint[CONFIG_KEY], version)
+    except CheckpointError as error:
+        raise CheckpointError(f"{path}: {error}") from None
     state_dict = migrate_state_dict(checkpoint["state_dict"], version)
     if fine_chance_seed is not None:
         config, state_dict = _with_fine_chance(config, state_dict, fine_chance_seed, path)
-    model = instantiate(OmegaConf.create(config).model, _convert_="partial")
+    try:
+        model = instantiate(OmegaConf.create(config).model, _convert_="partial")
+    except Exception as error:  # a config of another version or of a foreign project: say which file
+        raise CheckpointError(f"{path}: the stored model config does not build here: {error}") from error
     _load_weights(model, state_dict, path)
     model.run_config = config
     return model
@@ -94,7 +105,7 @@ def _with_fine_chance(
     """The config with a random fine formulation, and the weights without the learned formulation's."""
     fine = config["model"].get("fine") or {}
     if "formulation" not in fine:
-        raise TypeError(f"{path}: fine_chance needs a model with a fine stage (model.fine.formulation)")
+        raise CheckpointError(f"{path}: fine_chance needs a model with a fine stage (model.fine.formulation)")
     config = {**config, "model": {**config["model"], "fine": {
         **fine, "formulation": {"_target_": FINE_CHANCE_FORMULATION, "seed": seed},
     }}}
@@ -103,10 +114,13 @@ def _with_fine_chance(
 
 
 def _load_weights(model: RegistrationModule, state_dict: dict[str, torch.Tensor], path: Path) -> None:
-    """Loads ``state_dict`` into ``model``; a key mismatch names the checkpoint and the keys."""
-    result = model.load_state_dict(state_dict, strict=False)
+    """Loads ``state_dict`` into ``model``; a key or shape mismatch names the checkpoint and the keys."""
+    try:
+        result = model.load_state_dict(state_dict, strict=False)
+    except RuntimeError as error:  # shapes that do not fit (torch names the tensors, not the file)
+        raise CheckpointError(f"{path}: checkpoint weights do not fit the model its config builds: {error}") from None
     if result.missing_keys or result.unexpected_keys:
-        raise KeyError(
+        raise CheckpointError(
             f"{path}: checkpoint weights do not fit the model its config builds "
             f"(missing {sorted(result.missing_keys)}, unexpected {sorted(result.unexpected_keys)}); "
             "it was written by a version of dmm-align whose modules had other parameters"
@@ -137,9 +151,13 @@ def _metrics_callback(callbacks: list[L.Callback]) -> RegistrationMetricsCallbac
     raise KeyError("callbacks.metrics (RegistrationMetricsCallback) is required to evaluate")
 
 
-def _trainer(cfg: DictConfig, callbacks: list[L.Callback], loggers: list[Any], run_dir: Path) -> L.Trainer:
+def _trainer(
+    cfg: DictConfig, callbacks: list[L.Callback], loggers: list[Any], run_dir: Path, plugins: list[Any] | None = None
+) -> L.Trainer:
+    extra = {} if plugins is None else {"plugins": plugins}
     return instantiate(
-        cfg.trainer, callbacks=callbacks, logger=loggers or False, default_root_dir=str(run_dir), _convert_="partial"
+        cfg.trainer, callbacks=callbacks, logger=loggers or False, default_root_dir=str(run_dir), _convert_="partial",
+        **extra,
     )
 
 
@@ -157,41 +175,112 @@ def _set_test_iterations(model: RegistrationModule, iterations: int | None) -> N
         model.pose_solver = with_iterations(int(iterations))
 
 
+def _is_rank_zero() -> bool:
+    """Rank 0, also before the trainer exists (Lightning reads the rank from the launcher's environment)."""
+    return rank_zero_only.rank == 0
+
+
+def _training_callbacks(cfg: DictConfig) -> list[L.Callback]:
+    """The configured callbacks plus the RNG-state checkpointing a resumed run needs."""
+    callbacks = _callbacks(cfg, training=True)
+    if not any(isinstance(callback, RandomStateCallback) for callback in callbacks):
+        callbacks.append(RandomStateCallback())
+    return callbacks
+
+
+def _training_loggers(cfg: DictConfig, resuming: bool) -> list[Any]:
+    """The configured loggers; a resumed run's continue the run they logged before (:mod:`dmm_align.resume`)."""
+    if not cfg.get("logger"):
+        return []
+    if not resuming:
+        return _loggers(cfg)
+    return continued_loggers(cfg.logger, instantiate)
+
+
+def _save_final_checkpoint(trainer: L.Trainer) -> None:
+    """Saves ``last.ckpt`` at the final step when the periodic checkpoints stopped short of it (a budget that
+    is no multiple of ``every_n_train_steps``), so the folder's checkpoint is the trained (and tested) model
+    and a re-run of the finished run trains nothing."""
+    callback = trainer.checkpoint_callback
+    if not isinstance(callback, ModelCheckpoint) or not callback.save_last or callback.dirpath is None:
+        return
+    if getattr(callback, "_last_global_step_saved", -1) == trainer.global_step:
+        return
+    path = callback.format_checkpoint_name({}, callback.CHECKPOINT_NAME_LAST)
+    callback.last_model_path = path
+    trainer.save_checkpoint(path)
+
+
+def _row_in_own_process(cfg: DictConfig, task: str, run_dir: Path) -> dict[str, Any] | None:
+    """In a Hydra multirun, a row whose trainer starts several processes runs as its own ``dmm-align``
+    process (:mod:`dmm_align.distributed`); returns its summary, None when the row runs here."""
+    if not in_multirun():
+        return None
+    probe = instantiate(cfg.trainer, logger=False, callbacks=[], enable_checkpointing=False,
+                        enable_progress_bar=False, enable_model_summary=False, default_root_dir=str(run_dir))
+    if not needs_own_process(probe):
+        return None
+    code = run_job_in_subprocess(task, run_dir)
+    if code != 0:
+        raise RuntimeError(f"the multi-process row in {run_dir} failed (exit code {code}); see its log there")
+    for name in ("metrics.json", "metrics_val.json"):
+        if (run_dir / name).is_file():
+            return read_metrics_json(run_dir / name)
+    return {}
+
+
 def train(cfg: DictConfig) -> dict[str, Any]:
     """Fits the model, resuming from ``ckpt_path`` or the run folder's ``last.ckpt``, then tests it.
+
+    A killed run re-run with the same run folder continues from its last checkpoint: weights, optimizer,
+    schedulers, step counters, RNG states, the data order and position in the epoch, and the logger's run
+    (:mod:`dmm_align.resume`, :mod:`dmm_align.data.samplers`). A folder whose training is complete and whose
+    ``metrics.json`` exists is not trained again: its stored test metrics are returned. Checkpoints are
+    written atomically (:class:`~dmm_align.resume.AtomicCheckpointIO`).
 
     Returns:
         The test summary (or the last validation summary when ``test_after_fit`` is false).
     """
     L.seed_everything(cfg.seed, workers=True)
     run_dir = _run_dir(cfg)
-    _save_config(cfg, run_dir)
+    last = run_dir / "checkpoints" / "last.ckpt"
+    finished = finished_run(cfg, run_dir, last)
+    if finished is not None:
+        log.info("%s holds a finished training run (metrics.json, checkpoint at the configured budget): not "
+                 "training it again; use another hydra.run.dir or raise the budget to continue", run_dir)
+        return finished
+    own = _row_in_own_process(cfg, "train", run_dir)
+    if own is not None:
+        return own
+    if _is_rank_zero():
+        _save_config(cfg, run_dir)
     datamodule = instantiate(cfg.data, _convert_="partial")
     model = build_model(cfg)
     if not model.is_trainable:
         raise ValueError(f"model {model.preset_name!r} has no trainable parameters; evaluate it with `dmm-align eval`")
-    callbacks = _callbacks(cfg, training=True)
+    callbacks = _training_callbacks(cfg)
     metrics = _metrics_callback(callbacks)
-    loggers = _loggers(cfg)
     resume = cfg.get("ckpt_path")
-    last = run_dir / "checkpoints" / "last.ckpt"
     if resume is None and last.is_file():
         resume = str(last)
         log.info("resuming from %s", last)
+    loggers = _training_loggers(cfg, resuming=resume is not None and Path(resume) == last)
     try:
         with _quiet_lightning():
-            trainer = _trainer(cfg, callbacks, loggers, run_dir)
-            trainer.fit(model, datamodule=datamodule, ckpt_path=resume)
-            if model.last_validated_step != trainer.global_step:
-                # a run that stops on max_steps mid-epoch has not validated its final weights yet
-                trainer.validate(model, datamodule=datamodule, verbose=False)
-            if "val" in metrics.summaries:
-                write_metrics_json(run_dir / "metrics_val.json", metrics.summaries["val"], split="val")
-            if not cfg.get("test_after_fit", True):
-                return metrics.summaries.get("val", {})
-            _set_test_iterations(model, cfg.get("test_ransac_iterations"))
-            trainer.test(model, datamodule=datamodule, verbose=False)
-            return metrics.summaries["test"]
+            trainer = _trainer(cfg, callbacks, loggers, run_dir, plugins=[AtomicCheckpointIO()])
+            with child_command("train", trainer):
+                trainer.fit(model, datamodule=datamodule, ckpt_path=resume, weights_only=True)
+                _save_final_checkpoint(trainer)
+                if model.last_validated_step != trainer.global_step:
+                    # a run that stops on max_steps mid-epoch has not validated its final weights yet
+                    trainer.validate(model, datamodule=datamodule, verbose=False)
+                if "val" in metrics.summaries and trainer.is_global_zero:
+                    write_metrics_json(run_dir / "metrics_val.json", metrics.summaries["val"], split="val")
+                if not cfg.get("test_after_fit", True):
+                    return metrics.summaries.get("val", {})
+                _set_test_iterations(model, cfg.get("test_ransac_iterations"))
+                trainer.test(model, datamodule=datamodule, verbose=False)
+                return metrics.summaries["test"]
     finally:
         _finish_loggers(loggers)
 
@@ -204,7 +293,11 @@ def evaluate(cfg: DictConfig) -> dict[str, Any]:
     """
     L.seed_everything(cfg.seed, workers=True)
     run_dir = _run_dir(cfg)
-    _save_config(cfg, run_dir)
+    own = _row_in_own_process(cfg, "eval", run_dir)
+    if own is not None:
+        return own
+    if _is_rank_zero():
+        _save_config(cfg, run_dir)
     datamodule = instantiate(cfg.data, _convert_="partial")
     fine_chance_seed = int(cfg.seed) if cfg.get("fine_chance") else None
     if cfg.get("ckpt_path"):
@@ -221,13 +314,15 @@ def evaluate(cfg: DictConfig) -> dict[str, Any]:
         with _quiet_lightning():
             trainer = _trainer(cfg, callbacks, loggers, run_dir)
             split = cfg.get("split", "test")
-            if split == "test":
-                trainer.test(model, datamodule=datamodule, verbose=False)
-                return metrics.summaries["test"]
-            if split == "val":
+            if split not in ("test", "val"):
+                raise ValueError(f"split must be 'test' or 'val', got {split!r}")
+            with child_command("eval", trainer):
+                if split == "test":
+                    trainer.test(model, datamodule=datamodule, verbose=False)
+                    return metrics.summaries["test"]
                 trainer.validate(model, datamodule=datamodule, verbose=False)
-                write_metrics_json(run_dir / "metrics_val.json", metrics.summaries["val"], split="val")
+                if trainer.is_global_zero:
+                    write_metrics_json(run_dir / "metrics_val.json", metrics.summaries["val"], split="val")
                 return metrics.summaries["val"]
-            raise ValueError(f"split must be 'test' or 'val', got {split!r}")
     finally:
         _finish_loggers(loggers)

@@ -11,6 +11,7 @@ import pytest
 import torch
 
 from conftest import run_task
+from dmm_align.checkpoints import CheckpointError
 from dmm_align.cli.main import main
 from dmm_align.paths import REPO_ROOT
 from dmm_align.tasks import load_model_from_checkpoint
@@ -100,5 +101,5 @@ def test_train_resume_and_eval_from_checkpoint(tmp_path: Path) -> None:
     stored["state_dict"]["matching.offset"] = torch.zeros(())
     old_checkpoint = tmp_path / "old.ckpt"
     torch.save(stored, old_checkpoint)
-    with pytest.raises(KeyError, match=r"old\.ckpt: checkpoint weights do not fit .*unexpected \['matching\.offset'\]"):
+    with pytest.raises(CheckpointError, match=r"old\.ckpt: checkpoint weights do not fit .*unexpected \['matching\.offset'\]"):
         load_model_from_checkpoint(old_checkpoint)

@@ -16,3 +16,9 @@ checkpoint:
   save_top_k: 0
   # also mid-epoch, so a killed run loses at most this many steps
   every_n_train_steps: 100
+# no NaN / Inf reaches the optimizer: a step whose loss or gradients are not finite is skipped (on every
+# rank together), counted in train/skipped_steps; this many skipped steps in a row stop training
+numerical_guard:
+  _target_: dmm_align.numerics.NumericalGuard
+  max_consecutive_skips: 10
+  check_gradients: true

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import os
 import sys
 
 import hydra
@@ -34,7 +35,8 @@ def _run(task: str, cfg: DictConfig) -> float | None:
     except (DataError, CheckpointError) as error:  # bad input: one message naming the file, no traceback
         log.error("%s", error)
         sys.exit(2)
-    if summary:
+    # under DDP every process returns the summary; one table is printed, by rank 0
+    if summary and int(os.environ.get("RANK", os.environ.get("LOCAL_RANK", "0"))) == 0:
         _print_summary(summary)
         log.info("run folder: %s", cfg.paths.run_dir)
         rr = summary.get("overall", {}).get("RR")

@@ -6,12 +6,14 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+import math
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
 import lightning as L
 import numpy as np
+import torch
 from torch.utils.data import DataLoader
 
 from dmm_align.data.dataset import AugmentConfig, PairDataset, collate_pairs
@@ -19,6 +21,7 @@ from dmm_align.data.errors import DataError
 from dmm_align.data.index import PairIndex, PairRecord
 from dmm_align.data.pairs import PairParams
 from dmm_align.data.prepare import prepare_pairs
+from dmm_align.data.samplers import EpochSampler, ResumableDataLoader, ShardSampler
 from dmm_align.data.readers import FrameReader
 from dmm_align.paths import resolve_path
 
@@ -46,11 +49,12 @@ class PairDataModule(L.LightningDataModule):
         image_height, image_width: network input size.
         grayscale: 1-channel input.
         point_cap: points per cloud at most.
-        batch_size, num_workers: loader settings.
+        batch_size, num_workers: loader settings (batch size per process).
         augment: :class:`AugmentConfig` fields (training only).
         occlusion_ratio, occlusion_ball_radius: occlusion degradation of every split (0 = off).
         max_pairs: split -> cap on the number of pairs (evenly spaced subset), None for all.
-        seed: base seed of the per-sample randomness.
+        seed: base seed of the training order (a permutation per (seed, epoch)) and of the per-sample
+            randomness (per (seed, epoch, index); see :class:`PairDataset`).
         progress: show progress bars while preparing.
     """
 
@@ -178,24 +182,43 @@ class PairDataModule(L.LightningDataModule):
             seed=self.seed,
         )
 
-    def _loader(self, split: str, shuffle: bool) -> DataLoader:
-        return DataLoader(
-            self.dataset(split),
-            batch_size=self.batch_size,
-            shuffle=shuffle,
-            num_workers=self.num_workers,
-            collate_fn=collate_pairs,
-            persistent_workers=self.num_workers > 0,
-        )
+    def _loader_options(self) -> dict[str, Any]:
+        # a generator of its own: iterating a loader draws its worker base seed from it, not from the global
+        # RNG that the model's training step reads
+        return {
+            "batch_size": self.batch_size,
+            "num_workers": self.num_workers,
+            "collate_fn": collate_pairs,
+            "persistent_workers": self.num_workers > 0,
+            "generator": torch.Generator().manual_seed(self.seed % 2**63),
+        }
+
+    def _training_progress(self) -> tuple[int, float]:
+        """(batches of the current training epoch consumed, batches per epoch), from the attached trainer."""
+        trainer = self.trainer
+        if trainer is None:
+            return 0, math.inf
+        return trainer.fit_loop.epoch_loop.batch_progress.current.ready, trainer.num_training_batches
 
     def prepare_data(self) -> None:
         self.index()
 
-    def train_dataloader(self) -> DataLoader:
-        return self._loader("train", shuffle=True)
+    def train_dataloader(self) -> ResumableDataLoader:
+        """Training order: a (seed, epoch) permutation, this process's share of it (under torch.distributed),
+        resumable mid-epoch from a checkpoint (:mod:`dmm_align.data.samplers`)."""
+        dataset = self.dataset("train")
+        return ResumableDataLoader(
+            dataset, sampler=EpochSampler(dataset, seed=self.seed), progress=self._training_progress,
+            **self._loader_options(),
+        )
+
+    def _evaluation_loader(self, split: str) -> DataLoader:
+        """The pairs in order; under torch.distributed each process a disjoint share, without padding."""
+        dataset = self.dataset(split)
+        return DataLoader(dataset, sampler=ShardSampler(dataset), **self._loader_options())
 
     def val_dataloader(self) -> DataLoader:
-        return self._loader("val", shuffle=False)
+        return self._evaluation_loader("val")
 
     def test_dataloader(self) -> DataLoader:
-        return self._loader("test", shuffle=False)
+        return self._evaluation_loader("test")

@@ -74,8 +74,12 @@ class PairDataset(Dataset):
         occlusion_ratio: share of the cloud removed in local balls (0 = off).
         occlusion_ball_radius: radius of those balls, metres.
         pose_tolerance: rigidity tolerance of the ground truth.
-        seed: base seed; sample i draws from ``(seed, i)`` (and, when augmenting, a per-process count of
-            draws, so each epoch sees new augmentations), so evaluation is deterministic.
+        seed: base seed. Sample ``i`` draws its randomness (point cap, occlusion, augmentation) from
+            ``(seed, i, 0)``; when augmenting, from ``(seed, i, 1 + epoch)``, so each epoch sees new
+            augmentations and the same sample of the same epoch gets the same ones in every process, worker
+            and resumed run. The epoch comes with the key (``dataset[(epoch, i)]``, as
+            :class:`~dmm_align.data.samplers.EpochSampler` yields them) or, for ``dataset[i]``, from
+            :attr:`epoch`.
     """
 
     def __init__(
@@ -99,7 +103,7 @@ class PairDataset(Dataset):
         self.occlusion_ball_radius = occlusion_ball_radius
         self.pose_tolerance = pose_tolerance
         self.seed = seed
-        self._draws = 0
+        self.epoch = 0
 
     def __len__(self) -> int:
         return len(self.records)
@@ -120,10 +124,15 @@ class PairDataset(Dataset):
         image = image[None] if image.ndim == 2 else image.transpose(2, 0, 1)
         return image, original
 
-    def __getitem__(self, index: int) -> PairSample:
+    def sample_rng(self, index: int, epoch: int | None = None) -> np.random.Generator:
+        """The generator of sample ``index``'s randomness in ``epoch`` (None: :attr:`epoch`)."""
+        epoch = self.epoch if epoch is None else int(epoch)
+        return np.random.default_rng([self.seed, index, 1 + epoch if self.augment else 0])
+
+    def __getitem__(self, key: int | tuple[int, int]) -> PairSample:
+        epoch, index = (int(key[0]), int(key[1])) if isinstance(key, tuple) else (None, int(key))
         record = self.records[index]
-        self._draws += 1
-        rng = np.random.default_rng([self.seed, index, self._draws if self.augment else 0])
+        rng = self.sample_rng(index, epoch)
         image, original = self._image(record)
         depth = read_depth(record.depth_file, record.depth_scale)
         check_depth_matches(depth, record.depth_file, original, record.image_file)

@@ -239,9 +239,12 @@ class RegistrationModule(L.LightningModule):
         return self.model_step(batch, "test")
 
     def training_step(self, batch: PairBatch, batch_idx: int) -> Tensor:
+        """The step's weighted loss. It is kept (detached) as :attr:`last_train_loss` for the numerical guard
+        (:class:`dmm_align.numerics.NumericalGuard`), which skips the optimizer step when it is not finite."""
         output = self.model_step(batch, "train")
         if output.loss is None:
             raise RuntimeError(f"model {self.preset_name!r} emits no loss terms: nothing to train")
+        self.last_train_loss = output.loss.detach()
         self._log_losses(output, "train")
         return output.loss
 
@@ -272,7 +275,10 @@ class RegistrationModule(L.LightningModule):
 
     def on_fit_start(self) -> None:
         calibrate = getattr(self.point_backbone, "calibrate", None)
-        if not (self.calibrate_neighbors and calibrate is not None and self.global_step == 0):
+        # a run resumed from a checkpoint has its calibrated caps in the checkpoint (Lightning restores the
+        # step counter only after this hook, so global_step is still 0 here)
+        resuming = self.trainer.ckpt_path is not None
+        if not (self.calibrate_neighbors and calibrate is not None and self.global_step == 0 and not resuming):
             return
         dataset = self.trainer.datamodule.dataset("train")
         limits = calibrate(dataset.points_iter(limit=200))
