@@ -87,9 +87,12 @@ def test_bad_input_exits_2_naming_the_file(tmp_path: Path, capsys: pytest.Captur
     code, stdout, stderr = run(["7scenes", "--root", str(root), "--out", str(out), "--on-bad-frame", "skip", *FAST], capsys)
     assert code == 0, stderr
     summary, _, listed = stdout.partition("skipped 2 bad frame(s), fragment(s) or entries:\n")
-    assert "skipped 2 bad frame(s)" in summary
+    assert "skipped 2 bad frame(s)" in summary and "dropped 2 fragment(s)" in summary
+    listed, _, dropped = listed.partition("dropped 2 fragment(s) holding them, with the pairs they would have made:\n")
     assert listed.splitlines() == [f"  {bad_pose}: pose contains NaN or inf",
                                    f"  {bad_depth}: PNG file is truncated (no IEND chunk at its end)"]
+    assert dropped.splitlines() == [f"  {root}: fragment of frames 0-1 dropped (PNG file is truncated (no IEND chunk at its end))",
+                                    f"  {root}: fragment of frames 4-5 dropped (frame(s) 4 skipped)"]
 
 
 def test_bad_rgbdv2_pose_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

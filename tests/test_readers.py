@@ -359,8 +359,11 @@ def test_bad_frame_is_an_error_or_a_counted_skip(tmp_path: Path, case: str) -> N
     assert str(bad_file) not in used
     frame = bad_file.name[len("frame-") : len("frame-000000")]
     assert int(frame) not in {record.query_frame for record in report.index.records("test")}
-    if "depth" in bad_file.name:  # a bad depth file drops its fragments (a bad pose drops just the frame)
-        assert not any(r.fragment_frames[0] <= int(frame) <= r.fragment_frames[1] for r in report.index.records("test"))
+    # the fragment holding the bad frame is dropped, and said so; no other fragment moves (frame numbers)
+    assert not any(r.fragment_frames[0] <= int(frame) <= r.fragment_frames[1] for r in report.index.records("test"))
+    assert any(f"frames {(int(frame) // PARAMS.stride) * PARAMS.stride}-" in message for message in report.dropped)
+    assert written["dropped"] == report.dropped and "dropped" in report.summary()
+    assert all((r.fragment_frames[0] - 0) % PARAMS.stride == 0 for r in report.index.records("test"))
 
 
 def test_empty_fragment_after_cropping(tmp_path: Path) -> None:

@@ -220,10 +220,13 @@ def _import_matr(args: argparse.Namespace, reader: FrameReader, pose_tolerance: 
     return _with_skipped(text, index.skipped)
 
 
-def _with_skipped(text: str, skipped: list[str]) -> str:
+def _with_skipped(text: str, skipped: list[str], dropped: list[str] | None = None) -> str:
     if skipped:
         listed = "\n".join(f"  {message}" for message in skipped)
         text += f"\nskipped {len(skipped)} bad frame(s), fragment(s) or entries:\n{listed}"
+    if dropped:
+        listed = "\n".join(f"  {message}" for message in dropped)
+        text += f"\ndropped {len(dropped)} fragment(s) holding them, with the pairs they would have made:\n{listed}"
     return text
 
 
@@ -250,7 +253,7 @@ def _prepare(args: argparse.Namespace) -> str:
         args.dataset, reader, Path(root), args.out, _pair_params(args, config, reader), splits,
         pose_tolerance, on_bad_frame, progress=not args.no_progress,
     )
-    return _with_skipped(f"prepared {args.dataset}: {report.summary()}", report.skipped)
+    return _with_skipped(f"prepared {args.dataset}: {report.summary()}", report.skipped, report.dropped)
 
 
 def run_prepare(args: argparse.Namespace) -> int:

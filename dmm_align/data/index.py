@@ -115,6 +115,7 @@ class PairIndex:
         params: the pair construction parameters used.
         splits: split name -> records.
         skipped: frames or fragments skipped under ``on_bad_frame=skip``, as messages.
+        dropped: fragments dropped because a frame of them was skipped, as messages.
     """
 
     dataset: str
@@ -123,6 +124,7 @@ class PairIndex:
     params: dict[str, Any]
     splits: dict[str, list[PairRecord]]
     skipped: list[str] = field(default_factory=list)
+    dropped: list[str] = field(default_factory=list)
 
     @property
     def path(self) -> Path:
@@ -137,6 +139,7 @@ class PairIndex:
             "params": self.params,
             "num_pairs": {split: len(records) for split, records in self.splits.items()},
             "skipped": self.skipped,
+            "dropped": self.dropped,
             "splits": {
                 split: [r.to_json(self.raw_root, self.root) for r in records] for split, records in self.splits.items()
             },
@@ -164,7 +167,10 @@ class PairIndex:
             split: [PairRecord.from_json(e, raw, root, f"{path} [{split}][{i}]") for i, e in enumerate(entries)]
             for split, entries in payload["splits"].items()
         }
-        return PairIndex(payload["dataset"], raw, root, payload.get("params", {}), splits, payload.get("skipped", []))
+        return PairIndex(
+            payload["dataset"], raw, root, payload.get("params", {}), splits, payload.get("skipped", []),
+            payload.get("dropped", []),
+        )
 
     def records(self, split: str) -> list[PairRecord]:
         if split not in self.splits:

@@ -94,17 +94,27 @@ class PairCandidate:
     query: int
 
 
-def fragment_starts(num_frames: int, params: PairParams) -> list[int]:
-    """Positions where complete fragments start."""
-    return list(range(0, num_frames - params.fragment_frames + 1, params.stride))
+def fragment_starts(frame_numbers: list[int], params: PairParams) -> list[int]:
+    """First frame numbers of the fragments of a sequence part: every ``stride``-th number from its first
+    frame, while a whole fragment fits before its last. On frame numbers, not list positions, so a frame
+    skipped as bad drops the fragments that hold it and shifts no other fragment.
+
+    Args:
+        frame_numbers: the part's frame numbers, ascending (gaps where frames were skipped).
+    """
+    if not frame_numbers:
+        return []
+    first, last = frame_numbers[0], frame_numbers[-1]
+    return list(range(first, last - params.fragment_frames + 2, params.stride))
 
 
-def query_candidates(start: int, num_frames: int, params: PairParams) -> list[int]:
-    """Query positions in the windows before and after the fragment at ``start``, every s-th frame."""
+def query_candidates(start: int, first: int, last: int, params: PairParams) -> list[int]:
+    """Query frame numbers in the windows before and after the fragment starting at frame ``start``, every
+    s-th frame, within the part's frames ``first`` .. ``last`` (the caller drops numbers it has no frame for)."""
     end = start + params.fragment_frames
-    before = range(start - params.query_stride, max(-1, start - params.window - 1), -params.query_stride)
-    after = range(end, min(num_frames, end + params.window), params.query_stride)
-    return sorted(i for i in (*before, *after) if 0 <= i < num_frames)
+    before = range(start - params.query_stride, max(first - 1, start - params.window - 1), -params.query_stride)
+    after = range(end, min(last + 1, end + params.window), params.query_stride)
+    return sorted(i for i in (*before, *after) if first <= i <= last)
 
 
 def lift_depth(depth: np.ndarray, intrinsics: np.ndarray, pixel_stride: int, max_depth: float) -> np.ndarray:

@@ -8,6 +8,7 @@ resumes where it stopped and a frame repaired or damaged since is read again.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import re
@@ -66,6 +67,7 @@ class PrepareReport:
     seconds: float
     reused_units: int
     skipped: list[str]
+    dropped: list[str] = dataclasses.field(default_factory=list)
 
     def summary(self) -> str:
         counts = ", ".join(f"{split}: {len(records)}" for split, records in self.index.splits.items())
@@ -73,7 +75,9 @@ class PrepareReport:
         if self.reused_units:
             text += f"; reused {self.reused_units} finished sequence part(s)"
         if self.skipped:
-            text += f"; skipped {len(self.skipped)} bad frame(s) or fragment(s)"
+            text += f"; skipped {len(self.skipped)} bad frame(s)"
+        if self.dropped:
+            text += f"; dropped {len(self.dropped)} fragment(s) holding them, with the pairs they would have made"
         return text
 
 
@@ -166,24 +170,34 @@ def _pairs_of_unit(
     progress: tqdm,
 ) -> list[PairRecord]:
     records = []
-    starts = fragment_starts(len(frames), params)
-    for start in starts:
+    by_number = {frame.index: frame for frame in frames}
+    numbers = [frame.index for frame in frames]
+    for start in fragment_starts(numbers, params):
         progress.update(1)
-        fragment = frames[start : start + params.fragment_frames]
+        wanted = range(start, start + params.fragment_frames)
+        missing = [number for number in wanted if number not in by_number]
+        if missing:  # a frame of it was skipped as bad: the fragment is dropped, the others keep their frames
+            bad_frames.drop(f"{unit.sequence.path}: fragment of frames {start}-{wanted[-1]} dropped "
+                            f"(frame(s) {', '.join(map(str, missing))} skipped)")
+            continue
+        fragment = [by_number[number] for number in wanted]
         try:
             for frame in fragment:
                 _frame_size(frame.color_file, frame.depth_file)
             cloud = fuse_fragment(fragment, intrinsics, params)
         except DataError as error:
             bad_frames.handle(error)
+            bad_frames.drop(f"{unit.sequence.path}: fragment of frames {start}-{wanted[-1]} dropped ({error.problem})")
             continue
         cloud_file = _cloud_path(out_dir, unit, params, fragment[0].index)
         cloud_file.parent.mkdir(parents=True, exist_ok=True)
         np.save(cloud_file, cloud)
         tree = cKDTree(cloud)
         probe = cloud[:: max(1, len(cloud) // 2000)]
-        for position in query_candidates(start, len(frames), params):
-            query = frames[position]
+        for number in query_candidates(start, numbers[0], numbers[-1], params):
+            if number not in by_number:
+                continue
+            query = by_number[number]
             cloud_to_image = np.linalg.inv(query.pose) @ fragment[0].pose
             try:
                 image_size = _frame_size(query.color_file, query.depth_file)
@@ -278,7 +292,7 @@ def prepare_pairs(
             first, last = unit.frame_range
             frames = [f for f in frames if first <= f.index <= last]
         frames_of[unit] = frames
-    total = sum(len(fragment_starts(len(frames), params)) for frames in frames_of.values())
+    total = sum(len(fragment_starts([f.index for f in frames], params)) for frames in frames_of.values())
     split_records: dict[str, list[PairRecord]] = {unit.split: [] for unit in units}
     reused = 0
     with tqdm(total=total, desc=f"prepare {dataset}", unit="fragment", disable=not progress) as bar:
@@ -291,27 +305,32 @@ def prepare_pairs(
                 records = [PairRecord.from_json(e, raw_root, out_dir, str(part_file)) for e in part["records"]]
                 for item in part.get("skipped", []):  # replayed: raises again under on_bad_frame=error
                     bad_frames.handle(DataError(item["path"], item["problem"]))
-                bar.update(len(fragment_starts(len(frames_of[unit]), params)))
+                for message in part.get("dropped", []):
+                    bad_frames.drop(message)
+                bar.update(len(fragment_starts(frame_numbers, params)))
                 reused += 1
             else:
                 intrinsics = reader.intrinsics(unit.sequence)
-                first_skip = len(bad_frames.skipped)
+                first_skip, first_drop = len(bad_frames.skipped), len(bad_frames.dropped)
                 records = _pairs_of_unit(unit, frames_of[unit], intrinsics, params, out_dir, bad_frames, bar)
                 write_json_atomic(
                     part_file,
                     {"unit": unit.sequence.key, "frame_range": unit.frame_range, "frames": frame_numbers,
                      "inputs": fingerprint, "records": [r.to_json(raw_root, out_dir) for r in records],
                      "skipped": [{"path": None if e.path is None else str(e.path), "problem": e.problem}
-                                 for e in bad_frames.skipped[first_skip:]]},
+                                 for e in bad_frames.skipped[first_skip:]],
+                     "dropped": bad_frames.dropped[first_drop:]},
                 )
             split_records[unit.split].extend(records)
     skipped = list(dict.fromkeys(str(error) for error in bad_frames.skipped))  # a bad query is met once per fragment
+    dropped = list(dict.fromkeys(bad_frames.dropped))
     if not any(split_records.values()):
         raise DataError(raw_root, (
             f"no pair passed the pair construction ({total} fragment(s) in {len(units)} sequence part(s), "
-            f"{len(skipped)} bad frame(s) skipped, minimum overlap {params.min_overlap}); nothing was written "
+            f"{len(skipped)} bad frame(s) skipped, {len(dropped)} fragment(s) dropped, minimum overlap "
+            f"{params.min_overlap}); nothing was written "
             "to the index"
         ))
-    index = PairIndex(dataset, raw_root, out_dir, {"pairs": asdict(params)}, split_records, skipped)
+    index = PairIndex(dataset, raw_root, out_dir, {"pairs": asdict(params)}, split_records, skipped, dropped)
     index.write()
-    return PrepareReport(index, time.perf_counter() - started, reused, skipped)
+    return PrepareReport(index, time.perf_counter() - started, reused, skipped, dropped)

@@ -41,13 +41,18 @@ class Sequence:
 
 
 class BadFrameLog:
-    """Counts frames skipped under ``on_bad_frame=skip`` and why."""
+    """Counts frames skipped under ``on_bad_frame=skip`` and why, and the fragments they dropped."""
 
     def __init__(self, policy: str = "error") -> None:
         if policy not in ("error", "skip"):
             raise DataError(None, f"data.on_bad_frame must be 'error' or 'skip', got {policy!r}")
         self.policy = policy
         self.skipped: list[DataError] = []
+        self.dropped: list[str] = []
+
+    def drop(self, message: str) -> None:
+        """Records a fragment dropped because a frame of it was skipped (only under ``skip``)."""
+        self.dropped.append(message)
 
     def handle(self, error: DataError) -> None:
         """Re-raises under ``error``; records the frame under ``skip``."""
