@@ -351,7 +351,7 @@ def test_metrics_json_round_trip(tmp_path):
     assert [p.name for p in path.parent.iterdir()] == ["metrics.json"]  # no temporary file left
     document = read_metrics_json(path)
     keys = ["schema", "split", "pose_source", "correspondences", "thresholds", "overall", "per_scene", "num_pairs",
-            "num_failed"]
+            "num_failed", "data"]
     assert list(document) == keys
     assert document["schema"] == 1 and document["split"] == "test" and document["pose_source"] == "ransac"
     assert document["correspondences"] == "round 0, after the hinge"

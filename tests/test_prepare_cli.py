@@ -179,3 +179,16 @@ def test_rerun_reads_again_a_frame_changed_since(tmp_path: Path, capsys: pytest.
     assert code == 0, stderr
     assert "reused" not in stdout  # the repaired frame's part is prepared again
 
+
+
+def test_metrics_json_records_what_prepare_skipped(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from conftest import run_task
+
+    root = write_sevenscenes_flat(tmp_path / "raw", num_frames=6)
+    bad_pose = _break_nan_pose(root)
+    out = tmp_path / "out"
+    assert run(["7scenes", "--root", str(root), "--out", str(out), "--on-bad-frame", "skip", *FAST], capsys)[0] == 0
+    run_task("eval", ["model=oracle", "data=7scenes", f"data.root={out}", "test_ransac_iterations=200"], tmp_path / "run")
+    data = json.loads((tmp_path / "run" / "metrics.json").read_text())["data"]
+    assert data["skipped_frames"] == 1 and data["skipped"] == [f"{bad_pose}: pose contains NaN or inf"]
+    assert data["dropped_fragments"] == 1 and "fragment of frames 4-5 dropped" in data["dropped"][0]

@@ -169,6 +169,13 @@ class PairDataModule(L.LightningDataModule):
         return records
 
     # ------------------------------------------------------------------ loaders
+    def skips(self, split: str = "test") -> dict[str, list[str]]:
+        """What ``prepare`` skipped in the index that serves ``split``: bad frames and dropped fragments."""
+        index = self._test_index if split == "test" and self.test_root is not None else self.index()
+        if index is None:
+            index = PairIndex.read(self.test_root)
+        return {"skipped": list(index.skipped), "dropped": list(index.dropped)}
+
     def dataset(self, split: str) -> PairDataset:
         return PairDataset(
             self.records(split),

@@ -121,5 +121,7 @@ class RegistrationMetricsCallback(L.Callback):
         if summary is None or self.write_dir is None or not trainer.is_global_zero:
             return
         source = summary["pose_source"] or "unknown"
-        write_metrics_json(self.write_dir / "metrics.json", summary, split="test", pose_source=source)
+        skips = getattr(getattr(trainer, "datamodule", None), "skips", None)
+        write_metrics_json(self.write_dir / "metrics.json", summary, split="test", pose_source=source,
+                           data_skips=skips("test") if skips is not None else None)
         write_metrics_markdown(self.write_dir / "metrics.md", summary, split="test", pose_source=source)

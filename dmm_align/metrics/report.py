@@ -6,7 +6,11 @@
      "thresholds": {"preset", "inlier_m", "fmr_ratio", "rmse_m", "max_depth_m", "mask_invalid_depth"},
      "overall": {"IR", "FMR", "RR", "PIR", "RRE_deg", "RTE_m"},
      "per_scene": {scene: {"IR", "FMR", "RR", "PIR", "RRE_deg", "RTE_m", "num_pairs"}},
-     "num_pairs": N, "num_failed": F}
+     "num_pairs": N, "num_failed": F,
+     "data": {"skipped_frames", "dropped_fragments", "skipped", "dropped"}}
+
+``data`` says what ``prepare`` skipped in the evaluated split's index (``on_bad_frame=skip``): the bad
+frames and the fragments they dropped, so a number computed on fewer pairs says so.
 
 Fractions are in [0, 1]; undefined values (PIR without patches, RRE/RTE without a registered pair) are null.
 """
@@ -36,8 +40,9 @@ __all__ = [
 METRICS_SCHEMA = 1
 _TOP_KEYS = (
     "schema", "split", "pose_source", "correspondences", "thresholds", "overall", "per_scene", "num_pairs",
-    "num_failed",
+    "num_failed", "data",
 )
+_OPTIONAL_KEYS = {"correspondences", "data"}  # absent from files written before they were recorded
 _PERCENT = ("IR", "FMR", "RR", "PIR")
 
 
@@ -51,9 +56,13 @@ def _clean(value: Any) -> Any:
 
 
 def summary_to_dict(
-    summary: Mapping[str, Any], split: str | None = None, pose_source: str | None = None
+    summary: Mapping[str, Any],
+    split: str | None = None,
+    pose_source: str | None = None,
+    data_skips: Mapping[str, list[str]] | None = None,
 ) -> dict[str, Any]:
-    """The ``metrics.json`` document of a summary (a :class:`RegistrationSummary` or such a document)."""
+    """The ``metrics.json`` document of a summary (a :class:`RegistrationSummary` or such a document);
+    ``data_skips`` (``{"skipped", "dropped"}`` messages, :meth:`PairDataModule.skips`) fills ``data``."""
     source = dict(summary)
     overall = {key: source["overall"].get(key) for key in METRIC_NAMES}
     per_scene = {
@@ -70,8 +79,17 @@ def summary_to_dict(
         "per_scene": per_scene,
         "num_pairs": int(source["num_pairs"]),
         "num_failed": int(source["num_failed"]),
+        "data": _data_document(data_skips if data_skips is not None else source.get("data")),
     }
     return _clean(document)
+
+
+def _data_document(skips: Mapping[str, Any] | None) -> dict[str, Any] | None:
+    """``data`` of metrics.json: counts and messages of what prepare skipped (None when unknown)."""
+    if skips is None:
+        return None
+    skipped, dropped = list(skips.get("skipped", [])), list(skips.get("dropped", []))
+    return {"skipped_frames": len(skipped), "dropped_fragments": len(dropped), "skipped": skipped, "dropped": dropped}
 
 
 def _atomic_write(path: Path, text: str) -> None:
@@ -94,6 +112,7 @@ def write_metrics_json(
     summary: Mapping[str, Any],
     split: str,
     pose_source: str | None = None,
+    data_skips: Mapping[str, list[str]] | None = None,
 ) -> Path:
     """Writes ``metrics.json`` atomically (temporary file + ``os.replace``) and returns its path.
 
@@ -102,9 +121,10 @@ def write_metrics_json(
         summary: the epoch summary.
         split: dataset split evaluated ("test", "val", ...).
         pose_source: solver of the evaluated poses; the summary's own when None.
+        data_skips: what prepare skipped in the evaluated split's index (``data`` in the file).
     """
     path = Path(path)
-    document = summary_to_dict(summary, split, pose_source)
+    document = summary_to_dict(summary, split, pose_source, data_skips)
     _atomic_write(path, json.dumps(document, indent=2, allow_nan=False) + "\n")
     return path
 
@@ -112,8 +132,7 @@ def write_metrics_json(
 def read_metrics_json(path: str | os.PathLike[str]) -> dict[str, Any]:
     """Reads a ``metrics.json`` and checks its schema (raises ValueError on a mismatch)."""
     document = json.loads(Path(path).read_text(encoding="utf-8"))
-    # "correspondences" is absent from files written before the staged step recorded it
-    required = set(_TOP_KEYS) - {"correspondences"}
+    required = set(_TOP_KEYS) - _OPTIONAL_KEYS
     if document.get("schema") != METRICS_SCHEMA or not required <= set(document) <= set(_TOP_KEYS):
         raise ValueError(f"{path}: not a schema-{METRICS_SCHEMA} metrics.json (keys {list(document)})")
     return document
