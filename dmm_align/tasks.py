@@ -68,7 +68,8 @@ FINE_CHANCE_FORMULATION = "dmm_align.models.matching.formulations.RandomAssignme
 
 def load_model_from_checkpoint(path: str | Path, fine_chance_seed: int | None = None) -> RegistrationModule:
     """Rebuilds a model from a checkpoint alone: its stored config (migrated to the current layout), then
-    its weights. The file is read with :func:`dmm_align.checkpoints.read_checkpoint` (no code runs).
+    its weights, in eval mode. The file is read with :func:`dmm_align.checkpoints.read_checkpoint` (no code
+    runs).
 
     Args:
         path: the checkpoint.
@@ -96,7 +97,7 @@ def load_model_from_checkpoint(path: str | Path, fine_chance_seed: int | None = 
         raise CheckpointError(f"{path}: the stored model config does not build here: {error}") from error
     _load_weights(model, state_dict, path)
     model.run_config = config
-    return model
+    return model.eval()
 
 
 def _with_fine_chance(

@@ -215,7 +215,10 @@ class GeometricState:
             lies outside the image.
         visible: (P, m, k) bool, the candidate point is in front of the camera, projects inside the image
             and lies on the front surface at its own projection (within the geometry's tolerance).
-        confidence: (P, m) each pixel's assignment mass off the dustbin, 1 - dustbin.
+        confidence: (P, m) each pixel's assignment mass off the dustbin, 1 - dustbin (0 on padded rows).
+        success: (B,) whether the pose it was computed from is a solver's pose; where False (RANSAC found
+            none: the identity) the state describes no estimate, and a refinement should not trust it.
+            None when unknown.
     """
 
     transform: Tensor
@@ -226,6 +229,7 @@ class GeometricState:
     front_gap: Tensor
     visible: Tensor
     confidence: Tensor
+    success: Tensor | None = None
 
 
 @dataclass(frozen=True)
@@ -237,8 +241,9 @@ class StepOutput:
         coarse: the coarse stage's patch pairs and loss (None for models without one).
         assignment: the final local assignment (after the loop's refinements; None without a fine stage).
         rounds: the loop's rounds, round 0 first (extraction, hinge, geometric state of each).
-        patch_pairs: the predicted patch pairs, ``is_inlier`` by the reference PIR definition (the final
-            assignment's; None without patches).
+        patch_pairs: the predicted patch pairs: the final assignment's, ``is_inlier`` by the reference
+            (in-pair) PIR definition; for a model with a coarse stage and no fine stage, the coarse stage's
+            (``is_inlier``: membership in its GT patch pairs); None without patches.
         pose: the evaluated pose: PnP-RANSAC on the final correspondences; None in training.
         loss: the weighted total loss (None when nothing is trainable).
         loss_terms: the unweighted named terms behind ``loss``.

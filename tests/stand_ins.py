@@ -8,7 +8,7 @@ import dataclasses
 import torch
 from torch import Tensor
 
-from dmm_align.models.base import HingeInput, HingeOutput, TeacherInput, TeacherOutput
+from dmm_align.models.base import HingeInput, HingeOutput, RefinementOutput, TeacherInput, TeacherOutput
 from dmm_align.models.features import ImageFeatures, PairFeatures, PointFeatures
 from dmm_align.models.identity import NoHinge, NoRefinement, NoTeacher
 from dmm_align.models.image.resnet_fpn import ResNetFPN
@@ -81,18 +81,19 @@ class FirstSampleExtraction(BestPerRow):
 
 
 class SecondCandidateRefinement(NoRefinement):
-    """Swaps each row's first two candidates (the extraction then reads the second best)."""
+    """Swaps each row's first two candidates (the extraction then reads the second best); in training its
+    loss is the slice's mean weight."""
 
-    def forward(self, assignment: LocalAssignment, state: GeometricState, batch: PairBatch, feats: PairFeatures) -> LocalAssignment:
+    def forward(self, assignment: LocalAssignment, state: GeometricState, batch: PairBatch, feats: PairFeatures) -> RefinementOutput:
         assert state is not None, "a refinement round always has the previous round's state"
         order = torch.tensor([1, 0, *range(2, assignment.num_candidates)])
-        return dataclasses.replace(
+        return RefinementOutput(dataclasses.replace(
             assignment,
             topk_index=assignment.topk_index[..., order],
             topk_logits=assignment.topk_logits[..., order],
             topk_log_weights=assignment.topk_log_weights[..., order],
             topk_weights=assignment.topk_weights[..., order],
-        )
+        ), {"stand_in_refinement": assignment.topk_weights.mean()} if self.training else {})
 
 
 class ShiftedPixelsHinge(NoHinge):
@@ -109,8 +110,8 @@ class ShiftedPixelsHinge(NoHinge):
 class ZeroConfidenceGeometry(ZBufferGeometry):
     """The z-buffer state with every confidence set to 0."""
 
-    def forward(self, transform: Tensor, batch: PairBatch, assignment: LocalAssignment | None) -> GeometricState:
-        state = super().forward(transform, batch, assignment)
+    def forward(self, pose: PoseEstimate, batch: PairBatch, assignment: LocalAssignment | None) -> GeometricState:
+        state = super().forward(pose, batch, assignment)
         return dataclasses.replace(state, confidence=torch.zeros_like(state.confidence))
 
 

@@ -41,7 +41,8 @@ def test_backbones_none_give_no_features() -> None:
 
 def test_refinement_none_is_identity() -> None:
     assignment = object()
-    assert NoRefinement()(assignment, None, _batch(), PairFeatures(None, None)) is assignment
+    out = NoRefinement()(assignment, None, _batch(), PairFeatures(None, None))
+    assert out.assignment is assignment and out.losses == {}
 
 
 def test_hinge_none_passes_correspondences_and_solves_no_unread_pose() -> None:

@@ -132,3 +132,23 @@ def test_a_stand_in_of_each_axis_changes_the_output(axis: str) -> None:
     assert type(eval(f"stand_in.{axis}")).__name__ == cls  # noqa: S307 (an attribute path of the test's own)
     out = _step(stand_in, stage)
     assert _signature(out) != _signature(reference), f"the {axis} stand-in changed nothing"
+
+
+def test_refinement_losses_sum_over_the_rounds() -> None:
+    model = _model("matr_baseline", "model.loop.iterations=2", "model.refinement._target_=stand_ins.SecondCandidateRefinement",
+                   "+model.loss_weights.stand_in_refinement=1.0")
+    out = _step(model, "train")
+    per_round = [r.losses["stand_in_refinement"] for r in out.rounds[1:]]
+    assert len(per_round) == 2 and out.rounds[0].losses == {}
+    torch.testing.assert_close(out.loss_terms["stand_in_refinement"], per_round[0] + per_round[1])
+
+
+def test_a_failed_pose_is_flagged_in_the_state() -> None:
+    """Round 0's RANSAC fails on untrained correspondences of sample 1 when it gets too few of them; the state
+    says so instead of passing the identity on as an estimate."""
+    model = _model("matr_baseline", "model.loop.iterations=1", "model.extraction._target_=stand_ins.FirstSampleExtraction")
+    out = _step(model)
+    state = out.rounds[0].state
+    assert state.success is not None and state.success.tolist() == out.rounds[0].hinge.pose.success.tolist()
+    assert not bool(state.success[1])  # sample 1 has no correspondence: no pose
+    assert (state.confidence >= 0).all() and (state.confidence <= 1).all()

@@ -39,6 +39,7 @@ __all__ = [
     "Hinge",
     "Geometry",
     "Refinement",
+    "RefinementOutput",
     "TeacherInput",
     "TeacherOutput",
     "Teacher",
@@ -133,10 +134,23 @@ class Hinge(nn.Module):
 
 
 class Geometry(nn.Module):
-    """A pose -> the geometric state of the batch (z-buffer, per-candidate cues)."""
+    """A pose -> the geometric state of the batch (z-buffer, per-candidate cues, and the pose's success)."""
 
-    def forward(self, transform: Tensor, batch: PairBatch, assignment: LocalAssignment | None) -> GeometricState:
+    def forward(self, pose: PoseEstimate, batch: PairBatch, assignment: LocalAssignment | None) -> GeometricState:
         raise NotImplementedError
+
+
+@dataclass(frozen=True)
+class RefinementOutput:
+    """What a refinement round returns.
+
+    Attributes:
+        assignment: the refined local assignment (its top-k slice edited).
+        losses: named, unweighted loss terms of this round (summed over the rounds by the step).
+    """
+
+    assignment: LocalAssignment
+    losses: dict[str, Tensor] = field(default_factory=dict)
 
 
 class Refinement(nn.Module):
@@ -145,7 +159,7 @@ class Refinement(nn.Module):
 
     def forward(
         self, assignment: LocalAssignment, state: GeometricState, batch: PairBatch, feats: PairFeatures
-    ) -> LocalAssignment:
+    ) -> RefinementOutput:
         raise NotImplementedError
 
 

@@ -11,6 +11,7 @@ from dmm_align.models.base import (
     ImageBackbone,
     PointBackbone,
     Refinement,
+    RefinementOutput,
     Teacher,
     TeacherInput,
     TeacherOutput,
@@ -46,8 +47,8 @@ class NoRefinement(Refinement):
 
     def forward(
         self, assignment: LocalAssignment, state: GeometricState, batch: PairBatch, feats: PairFeatures
-    ) -> LocalAssignment:
-        return assignment
+    ) -> RefinementOutput:
+        return RefinementOutput(assignment)
 
 
 @AXES["hinge"].register("none")

@@ -6,6 +6,7 @@ renders that pose's geometric state, which the next round's refinement and the t
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import torch
@@ -15,7 +16,7 @@ from dmm_align.geometry.state import geometric_state
 from dmm_align.models.base import Geometry, HingeOutput
 from dmm_align.models.matching.fine import LocalAssignment
 from dmm_align.registry import AXES
-from dmm_align.types import Correspondences, GeometricState, PairBatch
+from dmm_align.types import Correspondences, GeometricState, PairBatch, PoseEstimate
 
 __all__ = ["LoopSettings", "LoopRound", "ZBufferGeometry"]
 
@@ -45,6 +46,7 @@ class LoopRound:
         correspondences: the extracted correspondences.
         hinge: the hinge's output (its correspondences are the round's final ones).
         state: the geometric state of the hinge's pose (None when no later stage reads it).
+        losses: the round's refinement loss terms (rounds 1..L; the hinge's are in ``hinge.losses``).
     """
 
     index: int
@@ -52,13 +54,15 @@ class LoopRound:
     correspondences: Correspondences
     hinge: HingeOutput
     state: GeometricState | None
+    losses: dict[str, Tensor] = dataclasses.field(default_factory=dict)
 
 
 @AXES["geometry"].register("zbuffer")
 class ZBufferGeometry(Geometry):
     """The geometric state of a pose (:func:`dmm_align.geometry.state.geometric_state`): the z-buffer of the
     projected cloud, and per candidate of the local assignment its reprojection residual, depth, front gap,
-    visibility, and each pixel's confidence.
+    visibility, and each pixel's confidence; padded rows get confidence 0 and padded candidates are not
+    visible. It records whether each sample's pose is a solver's (``success``).
 
     Args:
         front_tolerance: a point within this depth (metres) of the z-buffer at its projection lies on the
@@ -71,7 +75,7 @@ class ZBufferGeometry(Geometry):
             raise ValueError(f"front_tolerance must be >= 0, got {front_tolerance}")
         self.front_tolerance = front_tolerance
 
-    def forward(self, transform: Tensor, batch: PairBatch, assignment: LocalAssignment | None) -> GeometricState:
+    def forward(self, pose: PoseEstimate, batch: PairBatch, assignment: LocalAssignment | None) -> GeometricState:
         if assignment is None:
             dtype, device = batch.points.dtype, batch.points.device
             candidate_points = torch.zeros(0, 0, 0, 3, dtype=dtype, device=device)
@@ -81,7 +85,13 @@ class ZBufferGeometry(Geometry):
         else:
             candidate_points, candidate_pixels = assignment.candidate_points, assignment.pixels
             pair_batch, dustbin = assignment.pair_batch, assignment.dustbin
-        return geometric_state(
-            transform, batch.points, batch.lengths, batch.intrinsics, batch.original_size,
+        state = geometric_state(
+            pose.transform, batch.points, batch.lengths, batch.intrinsics, batch.original_size,
             candidate_points, candidate_pixels, pair_batch, dustbin, front_tolerance=self.front_tolerance,
         )
+        if assignment is not None:
+            real = torch.isfinite(assignment.topk_logits)  # (P, m, k) candidates that are real columns
+            state = dataclasses.replace(
+                state, visible=state.visible & real, confidence=state.confidence * assignment.row_mask,
+            )
+        return dataclasses.replace(state, success=pose.success)

@@ -120,8 +120,16 @@ class RegistrationModule(L.LightningModule):
     # the step
 
     def model_step(self, batch: PairBatch, stage: str) -> StepOutput:
-        """The shared step, as its stages. Training solves no evaluation pose; evaluation runs no teacher."""
+        """The shared step, as its stages. Training solves no evaluation pose; evaluation runs no teacher.
+
+        Raises:
+            RuntimeError: when ``stage`` disagrees with the module's mode (the stages branch on
+                ``self.training``: a "test" step in train mode would sample GT patch pairs).
+        """
         training = stage == "train"
+        if training != self.training:
+            mode = "train" if self.training else "eval"
+            raise RuntimeError(f"model_step(stage={stage!r}) on a module in {mode} mode: call .train() or .eval() first")
         feats = self.encode(batch)                                             # 1. image and point features
         with stage_range("coarse"):
             coarse = self.coarse(batch, feats)                                 # 2. patch pairs, coarse loss
@@ -149,9 +157,10 @@ class RegistrationModule(L.LightningModule):
         rounds = [self._round(0, batch, feats, assignment, None, self.loop.iterations > 0 or teacher_reads_pose)]
         for index in range(1, self.loop.iterations + 1):
             with stage_range("refine"):
-                assignment = self.refinement(assignment, rounds[-1].state, batch, feats)
+                refined = self.refinement(assignment, rounds[-1].state, batch, feats)
+            assignment = refined.assignment
             needed = index < self.loop.iterations or teacher_reads_pose
-            rounds.append(self._round(index, batch, feats, assignment, rounds[-1], needed))
+            rounds.append(self._round(index, batch, feats, assignment, rounds[-1], needed, refined.losses))
         return tuple(rounds)
 
     def _round(
@@ -162,6 +171,7 @@ class RegistrationModule(L.LightningModule):
         assignment: LocalAssignment | None,
         previous: LoopRound | None,
         pose_needed: bool,
+        losses: dict[str, Tensor] | None = None,
     ) -> LoopRound:
         """extract -> hinge -> geometry; the state is rendered only when a later stage reads it."""
         with stage_range("extract"):
@@ -172,15 +182,17 @@ class RegistrationModule(L.LightningModule):
         state = None
         if pose_needed and hinge.pose is not None:
             with stage_range("geometry"):
-                state = self.geometry(hinge.pose.transform, batch, assignment)
-        return LoopRound(index, assignment, correspondences, hinge, state)
+                state = self.geometry(hinge.pose, batch, assignment)
+        return LoopRound(index, assignment, correspondences, hinge, state, dict(losses or {}))
 
     def distil(self, batch: PairBatch, feats: PairFeatures, final: LoopRound) -> dict[str, Tensor]:
         """Stage 6: the teacher's loss terms, with the final pose's and the GT pose's geometric states."""
         gt_state: GeometricState | None = None
         if self.teacher.needs_state:
+            gt_pose = PoseEstimate(batch.cloud_to_image, torch.ones(batch.batch_size, dtype=torch.bool,
+                                                                     device=batch.cloud_to_image.device), "gt")
             with stage_range("geometry"):
-                gt_state = self.geometry(batch.cloud_to_image, batch, final.assignment)
+                gt_state = self.geometry(gt_pose, batch, final.assignment)
         pose = final.hinge.pose
         with stage_range("teacher"):
             return self.teacher(TeacherInput(batch, feats, final.assignment, pose, final.state, gt_state)).losses
@@ -201,7 +213,7 @@ class RegistrationModule(L.LightningModule):
         pose: PoseEstimate | None,
         teacher_terms: dict[str, Tensor],
     ) -> StepOutput:
-        """Gathers the stages' loss terms (the losses of every round's hinge) and diagnostics."""
+        """Gathers the stages' loss terms (every round's refinement and hinge losses, summed) and diagnostics."""
         final = rounds[-1]
         assignment = final.assignment
         terms: dict[str, Tensor] = {}
@@ -210,7 +222,7 @@ class RegistrationModule(L.LightningModule):
         if rounds[0].assignment is not None:
             terms.update(rounds[0].assignment.losses)
         for loop_round in rounds:
-            for name, value in loop_round.hinge.losses.items():
+            for name, value in {**loop_round.losses, **loop_round.hinge.losses}.items():
                 terms[name] = terms[name] + value if name in terms else value
         terms.update(teacher_terms)
         with stage_range("losses"):
@@ -285,9 +297,9 @@ class RegistrationModule(L.LightningModule):
         log.info("point backbone neighbour caps calibrated on the training clouds: %s", limits)
 
     def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        checkpoint[CONFIG_VERSION_KEY] = CONFIG_VERSION
         if self.run_config is not None:
             checkpoint[CONFIG_KEY] = self.run_config
-            checkpoint[CONFIG_VERSION_KEY] = CONFIG_VERSION
 
     def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         """A resumed run of an older layout: its weights under the current parameter names (Lightning loads

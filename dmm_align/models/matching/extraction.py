@@ -93,8 +93,8 @@ def slice_best_rows(
         pair: (K,) patch pair of each kept row.
         row: (K,) the row within its patch pair.
         weight: (K,) the best candidate's weight (differentiable).
-        score: (K,) its score in the formulation's output (``FineAssignment.scores``, detached): the fine
-            score, or chance's random confidence.
+        score: (K,) its score in the slice (``topk_logits``, detached): the fine score, or chance's random
+            confidence.
     """
     best_col = assignment.topk_index[..., 0]  # (P, m)
     best_log = assignment.topk_log_weights[..., 0]
@@ -106,8 +106,7 @@ def slice_best_rows(
     if mutual:
         keep = keep & _is_column_best(assignment, best_col)
     pair, row = keep.nonzero(as_tuple=True)
-    scores = assignment.plan.scores if assignment.plan.scores is not None else assignment.scores
-    return pair, row, weight[pair, row], scores.detach()[pair, row, best_col[pair, row]]
+    return pair, row, weight[pair, row], assignment.topk_logits[pair, row, 0].detach()
 
 
 def _is_column_best(assignment: LocalAssignment, best_col: Tensor) -> Tensor:

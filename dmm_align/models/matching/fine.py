@@ -56,7 +56,8 @@ class LocalAssignment:
         gt_col: (P, m) GT column per row (n = none); None without ground truth.
         gt_row: (P, n) GT row per column (m = none); None without ground truth.
         topk_index: (P, m, k) each row's top-k candidate columns, best first.
-        topk_logits: (P, m, k) their scores (``-inf`` for padding).
+        topk_logits: (P, m, k) their scores in the formulation's output (``FineAssignment.scores``: the fine
+            scores, chance's random confidences), ``-inf`` for padding.
         topk_log_weights: (P, m, k) their log assignment (``-inf`` for padding).
         topk_weights: (P, m, k) their soft weights.
         log_dustbin: (P, m) each row's log dustbin (unmatched) mass.
@@ -175,7 +176,10 @@ class LocalMatching(FineStage):
         if coarse.ground_truth is not None:
             gt_col, gt_row, is_inlier = self._ground_truth(batch, coarse.ground_truth, pairs, rows, pixels, points, col_mask)
         k = min(self.num_candidates, scores.shape[-1])
-        topk_index, topk_logits, topk_weights, _ = topk_candidates(plan, scores, k)
+        # the slice carries the formulation's output scores (chance: its random confidences), which the
+        # extraction's cap ranks by, so a refinement that edits the slice changes the ranking too
+        plan_scores = plan.scores if plan.scores is not None else scores
+        topk_index, topk_logits, topk_weights, _ = topk_candidates(plan, plan_scores, k)
         topk_log_weights = torch.where(
             torch.isfinite(topk_logits),
             plan.log_assignment[:, : plan.num_rows, : plan.num_cols].gather(2, topk_index),

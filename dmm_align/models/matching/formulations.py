@@ -667,7 +667,11 @@ class RandomAssignment(FineFormulation):
 def extract_matches(
     assignment: FineAssignment, threshold: float, reject_dustbin_rows: bool = True, mutual: bool = False
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    """The one extraction rule: each real row's best real column, kept when its weight is high enough.
+    """The extraction rule on a full plan: each real row's best real column, kept when its weight is high
+    enough. The step extracts from the local assignment's top-k slice instead
+    (:class:`dmm_align.models.matching.extraction.BestPerRow`), which gives the same matches on an unrefined
+    assignment (``tests/test_matcher.py``); this full-plan form is the reference for that and for the
+    benchmarks.
 
     A row's best entry (largest inner ``log_assignment``) is kept when it is a real entry, its weight is
     > 0 and >= ``threshold``, with a dustbin and ``reject_dustbin_rows`` it beats the row's dustbin mass
