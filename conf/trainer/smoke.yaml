@@ -13,3 +13,6 @@ limit_test_batches: 2
 log_every_n_steps: 1
 enable_progress_bar: false
 enable_model_summary: false
+# bitwise the same run for a seed: deterministic kernels (on the CPU no slower; index_put accumulation
+# and its kin are otherwise not reproducible with more than one thread)
+deterministic: true
