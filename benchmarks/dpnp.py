@@ -57,7 +57,6 @@ def _threads_argument(argv: list[str]) -> str:
 os.environ["OMP_NUM_THREADS"] = _threads_argument(sys.argv[1:])
 
 import cv2  # noqa: E402
-import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -72,6 +71,7 @@ from dmm_align.geometry import (  # noqa: E402
     so3_exp,
 )
 from dmm_align.geometry.dpnp import dpnp, initial_pose_ransac  # noqa: E402
+from dmm_align.geometry.pnp import solve_pnp_iterative  # noqa: E402
 
 K = torch.tensor([[585.0, 0.0, 320.0], [0.0, 585.0, 240.0], [0.0, 0.0, 1.0]], dtype=torch.float64)
 SIZE = torch.tensor([639.0, 479.0], dtype=torch.float64)
@@ -113,14 +113,7 @@ def errors(estimate: torch.Tensor, truth: torch.Tensor) -> tuple[float, float]:
 
 def opencv_iterative(pixels: torch.Tensor, points: torch.Tensor, start: torch.Tensor) -> torch.Tensor:
     """``cv2.solvePnP(SOLVEPNP_ITERATIVE)`` with zero distortion from ``start`` (useExtrinsicGuess)."""
-    rvec, _ = cv2.Rodrigues(start[:3, :3].numpy())
-    tvec = start[:3, 3].numpy().reshape(3, 1).copy()
-    _, rvec, tvec = cv2.solvePnP(
-        points.numpy(), pixels.numpy(), K.numpy(), np.zeros(5), rvec, tvec, useExtrinsicGuess=True,
-        flags=cv2.SOLVEPNP_ITERATIVE,
-    )
-    rotation, _ = cv2.Rodrigues(rvec)
-    return make_transform(torch.from_numpy(rotation), torch.from_numpy(np.asarray(tvec).reshape(3)))
+    return solve_pnp_iterative(pixels, points, K, start)
 
 
 def round_robin_ms(

@@ -20,6 +20,7 @@ from dmm_align.geometry import (
     so3_exp,
 )
 from dmm_align.geometry.dpnp import DPnPFailure, dpnp, initial_pose_ransac, reprojection_residuals
+from dmm_align.geometry.pnp import solve_pnp_iterative
 
 F64 = torch.float64
 # Non-square pixels and an off-centre principal point, so that a (row, column) mix-up cannot cancel out.
@@ -71,15 +72,9 @@ def translation_gap(a: torch.Tensor, b: torch.Tensor) -> float:
 
 def opencv_iterative(pixels: torch.Tensor, points: torch.Tensor, guess: torch.Tensor) -> torch.Tensor:
     """``cv2.solvePnP(SOLVEPNP_ITERATIVE)``, zero distortion, from ``guess`` (useExtrinsicGuess)."""
-    rvec, _ = cv2.Rodrigues(guess[:3, :3].numpy())
-    tvec = guess[:3, 3].numpy().reshape(3, 1).copy()
-    ok, rvec, tvec = cv2.solvePnP(
-        points.numpy(), pixels.numpy(), K.numpy(), np.zeros(5), rvec, tvec, useExtrinsicGuess=True,
-        flags=cv2.SOLVEPNP_ITERATIVE,
-    )
-    assert ok
-    rotation, _ = cv2.Rodrigues(rvec)
-    return make_transform(torch.from_numpy(rotation), torch.from_numpy(tvec.reshape(3)))
+    transform = solve_pnp_iterative(pixels, points, K, guess)
+    assert transform is not None
+    return transform
 
 
 def small_problem(seed: int = 3, count: int = 10, noise: float = 0.7):

@@ -13,7 +13,7 @@ from torch import Tensor
 
 from dmm_align.geometry.se3 import make_transform
 
-__all__ = ["solve_pnp_ransac", "MIN_PNP_CORRESPONDENCES"]
+__all__ = ["solve_pnp_ransac", "solve_pnp_iterative", "MIN_PNP_CORRESPONDENCES"]
 
 MIN_PNP_CORRESPONDENCES = 4
 """OpenCV's solvePnPRansac asserts at least four correspondences."""
@@ -105,3 +105,33 @@ def solve_pnp_ransac(
     if inlier_index is not None and len(inlier_index) > 0:
         inliers[torch.from_numpy(np.asarray(inlier_index, dtype=np.int64).reshape(-1))] = True
     return transform, inliers
+
+
+def solve_pnp_iterative(
+    pixels: Tensor | np.ndarray, points: Tensor | np.ndarray, intrinsics: Tensor | np.ndarray, initial: Tensor
+) -> Tensor | None:
+    """OpenCV's iterative (Levenberg-Marquardt) ``solvePnP`` from ``initial``, zero distortion, unweighted:
+    the reference a weighted differentiable PnP is checked against.
+
+    Args:
+        pixels: (K, 2) pixel coordinates (x, y).
+        points: (K, 3) points in the cloud frame.
+        intrinsics: (3, 3).
+        initial: (4, 4) the starting cloud-to-camera pose (``useExtrinsicGuess``).
+
+    Returns:
+        (4, 4) float64 pose, None when OpenCV fails.
+    """
+    rvec, _ = cv2.Rodrigues(_as_float64(initial[:3, :3]))
+    tvec = _as_float64(initial[:3, 3]).reshape(3, 1).copy()
+    try:
+        ok, rvec, tvec = cv2.solvePnP(
+            _as_float64(points), _as_float64(pixels), _as_float64(intrinsics), np.zeros(5), rvec, tvec,
+            useExtrinsicGuess=True, flags=cv2.SOLVEPNP_ITERATIVE,
+        )
+    except cv2.error:
+        return None
+    if not ok:
+        return None
+    rotation, _ = cv2.Rodrigues(rvec)
+    return make_transform(torch.from_numpy(np.ascontiguousarray(rotation)), torch.from_numpy(np.asarray(tvec).reshape(3)))
