@@ -84,18 +84,19 @@ def stage_times(events: list[Any]) -> dict[str, dict[str, float]]:
     return {name: {"forward_ms": forward.get(name, 0.0), "backward_ms": backward.get(name, 0.0)} for name in names}
 
 
-def matmul_rate(threads: int, size: int = 1024, repeats: int = 10) -> float:
-    """This CPU's float32 matrix-product rate in FLOP/s at ``threads`` threads (the median of ``repeats``)."""
+def matmul_rate(threads: int, size: int = 1024, repeats: int = 40) -> float:
+    """This CPU's peak float32 matrix-product rate in FLOP/s at ``threads`` threads: the fastest of
+    ``repeats`` products (a floor is a bound, so it takes the best the CPU showed, not a typical run)."""
     torch.set_num_threads(threads)
     a, b = torch.randn(size, size), torch.randn(size, size)
-    for _ in range(3):
+    for _ in range(5):
         a @ b
     times = []
     for _ in range(repeats):
         start = time.perf_counter()
         a @ b
         times.append(time.perf_counter() - start)
-    return 2 * size**3 / statistics.median(times)
+    return 2 * size**3 / min(times)
 
 
 def stage_flops(model: Any, batch: Any) -> dict[str, int]:
@@ -112,7 +113,7 @@ def stage_flops(model: Any, batch: Any) -> dict[str, int]:
     }
 
 
-def profile_preset(preset: str, args: argparse.Namespace) -> dict[str, Any]:
+def profile_preset(preset: str, args: argparse.Namespace, rate: float) -> dict[str, Any]:
     cfg = compose("train", [f"model={preset}", "scale=cpu", "data=synthetic", "experiment=bench_synthetic_seen_hour",
                             f"seed={args.seed}", "logger=none", "data.progress=false", "paths.run_dir=/tmp/step_profile"])
     torch.manual_seed(args.seed)
@@ -143,7 +144,6 @@ def profile_preset(preset: str, args: argparse.Namespace) -> dict[str, Any]:
         name: {key: statistics.median(t.get(name, {}).get(key, 0.0) for t in per_step) for key in ("forward_ms", "backward_ms")}
         for name in names
     }
-    rate = matmul_rate(args.threads)
     flops = stage_flops(model, batches[-1])
     for name, count in flops.items():
         stages.setdefault(name, {"forward_ms": 0.0, "backward_ms": 0.0})
@@ -181,8 +181,9 @@ def main(argv: list[str] | None = None) -> None:
     torch.set_num_threads(args.threads)
     command = "python benchmarks/step_profile.py " + " ".join(sys.argv[1:] if argv is None else argv)
     records = []
+    rate = matmul_rate(args.threads)
     for preset in args.presets:
-        record = {**profile_preset(preset, args), "commit": git_commit(), "machine": machine_info(), "command": command}
+        record = {**profile_preset(preset, args, rate), "commit": git_commit(), "machine": machine_info(), "command": command}
         records = append_record(args.out / "step_profile.json", record,
                                 replaces=lambda r: r["preset"] == preset and r["commit"] == record["commit"])
         print(f"{preset}: step {record['step_ms']:.0f} ms")
