@@ -43,6 +43,16 @@ def _model(golden: dict, key: str):
     return model, record
 
 
+def _infer(model, batch):
+    """(coarse matches, local assignment, correspondences) of ``model`` in eval mode on ``batch``."""
+    model.eval()
+    with torch.no_grad():
+        feats = model.encode(batch)
+        coarse = model.coarse(batch, feats)
+        assignment = model.fine(batch, feats, coarse)
+        return coarse, assignment, model.extraction(assignment, batch)
+
+
 def _assert_close(actual: torch.Tensor, expected: torch.Tensor, name: str) -> None:
     assert actual.shape == expected.shape, f"{name}: shape {tuple(actual.shape)} != {tuple(expected.shape)}"
     if expected.dtype.is_floating_point:
@@ -67,13 +77,7 @@ def _assert_pairs(actual, expected: dict, coarse_pairs) -> None:
 @pytest.mark.parametrize("key", _records())
 def test_inference_outputs_match_the_previous_commit(golden: dict, key: str) -> None:
     model, record = _model(golden, key)
-    batch = two_plane_batch(96, 128)
-    model.eval()
-    with torch.no_grad():
-        feats = model.encode(batch)
-        coarse = model.coarse(batch, feats)
-        assignment = model.fine(batch, feats, coarse)
-        correspondences = model.extraction(assignment, batch)
+    coarse, assignment, correspondences = _infer(model, two_plane_batch(96, 128))
     expected = record["eval"]
     _assert_correspondences(correspondences, expected["correspondences"])
     _assert_pairs(assignment.patch_pairs, expected["patch_pairs"], coarse.pairs)
@@ -106,14 +110,9 @@ def test_training_step_matches_the_previous_commit(golden: dict, key: str) -> No
 def test_a_checkpoint_of_the_previous_commit_loads_and_matches() -> None:
     """A Lightning checkpoint written before the staged layout (config version 1) loads through the safe
     loader and matches what that commit's model matched."""
-    model = load_model_from_checkpoint(GOLDEN / "partial_ds_dustbin_b2c118d.ckpt").eval()
+    model = load_model_from_checkpoint(GOLDEN / "partial_ds_dustbin_b2c118d.ckpt")
     expected = torch.load(GOLDEN / "partial_ds_dustbin_b2c118d.outputs.pt", weights_only=True)
-    batch = two_plane_batch(96, 128)
-    with torch.no_grad():
-        feats = model.encode(batch)
-        coarse = model.coarse(batch, feats)
-        assignment = model.fine(batch, feats, coarse)
-        correspondences = model.extraction(assignment, batch)
+    coarse, assignment, correspondences = _infer(model, two_plane_batch(96, 128))
     _assert_correspondences(correspondences, expected["correspondences"])
     _assert_pairs(assignment.patch_pairs, expected["patch_pairs"], coarse.pairs)
     assert model.run_config["model"]["fine"]["formulation"]["_target_"].endswith("PartialDSDustbin")
