@@ -47,7 +47,6 @@ import tempfile
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from types import SimpleNamespace
 from typing import TYPE_CHECKING, Any
 
 import cv2
@@ -285,13 +284,19 @@ def read_cloud_file(path: str | Path) -> np.ndarray:
     return _check_cloud_array(points, path)
 
 
-def _image_file(image: str | Path | np.ndarray, tmp: Path) -> Path:
-    """The image as a file the data pipeline's reader takes: a path as is, an array as a lossless PNG."""
+def _decoded_image(image: str | Path | np.ndarray, grayscale: bool) -> np.ndarray:
+    """The image decoded by the data pipeline's readers, as training decodes its frames.
+
+    An array goes through a lossless PNG first: OpenCV's grayscale decoding of a colour file and its RGB-to-gray
+    conversion of an array round differently, and the pose must not depend on which of the two a user gave.
+    """
+    from dmm_align.data.frames import read_color, read_gray
+
     if isinstance(image, (str, Path)):
         path = Path(image)
         if not path.is_file():
             raise DataError(path, "image file not found")
-        return path
+        return read_gray(path) if grayscale else read_color(path)
     array = np.asarray(image)
     if array.dtype != np.uint8:
         raise DataError("image array", f"expected a uint8 image (H, W) or (H, W, 3) RGB, got dtype {array.dtype}")
@@ -299,26 +304,23 @@ def _image_file(image: str | Path | np.ndarray, tmp: Path) -> Path:
         array = array[..., 0]
     if not (array.ndim == 2 or (array.ndim == 3 and array.shape[2] == 3)) or min(array.shape[:2]) < 1:
         raise DataError("image array", f"expected (H, W) or (H, W, 3) RGB, got shape {array.shape}")
-    path = tmp / "image.png"
-    written = cv2.imwrite(str(path), array if array.ndim == 2 else cv2.cvtColor(array, cv2.COLOR_RGB2BGR))
-    if not written:
-        raise DataError(path, "cannot write the image array to a temporary PNG")
-    return path
+    with tempfile.TemporaryDirectory(prefix="dmm-align-register-") as tmp:
+        path = Path(tmp) / "image.png"
+        if not cv2.imwrite(str(path), array if array.ndim == 2 else cv2.cvtColor(array, cv2.COLOR_RGB2BGR)):
+            raise DataError(path, "cannot write the image array to a temporary PNG")
+        return read_gray(path) if grayscale else read_color(path)
 
 
 def prepare_image(image: str | Path | np.ndarray, settings: InputSettings) -> tuple[np.ndarray, tuple[int, int]]:
-    """The network input of an image, by the data pipeline's code (:meth:`PairDataset._image`).
+    """The network input of an image, by the data pipeline's code (:func:`dmm_align.data.dataset.network_image`).
 
     Returns:
         (C, h, w) float32 network input and (H, W) of the original.
     """
-    from dmm_align.data.dataset import PairDataset
+    from dmm_align.data.dataset import network_image
 
-    with tempfile.TemporaryDirectory(prefix="dmm-align-register-") as tmp:
-        path = _image_file(image, Path(tmp))
-        reader = PairDataset([], settings.image_size, grayscale=settings.grayscale)
-        network, original = reader._image(SimpleNamespace(image_file=path))  # the pipeline's own preprocessing
-    return network, (int(original[0]), int(original[1]))
+    decoded = _decoded_image(image, settings.grayscale)
+    return network_image(decoded, settings.image_size), (int(decoded.shape[0]), int(decoded.shape[1]))
 
 
 def cloud_diagonal(points: np.ndarray) -> float:

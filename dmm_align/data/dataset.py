@@ -17,7 +17,7 @@ from dmm_align.data.index import PairRecord
 from dmm_align.data.transforms import augment_cloud, cap_points, occlude_cloud
 from dmm_align.types import PairBatch
 
-__all__ = ["AugmentConfig", "PairSample", "PairDataset", "collate_pairs", "load_cloud"]
+__all__ = ["AugmentConfig", "PairSample", "PairDataset", "collate_pairs", "load_cloud", "network_image"]
 
 
 @dataclass(frozen=True)
@@ -60,6 +60,25 @@ def load_cloud(path: Path) -> np.ndarray:
     if not np.isfinite(points).all():
         raise DataError(path, "point cloud contains NaN or inf")
     return points
+
+
+def network_image(image: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """A decoded uint8 image as the networks take it: resized to ``size`` (h, w) by area averaging, scaled to
+    [0, 1] and mean-subtracted per channel.
+
+    Args:
+        image: (H, W) grayscale or (H, W, 3) RGB uint8.
+        size: (h, w) network input size.
+
+    Returns:
+        (C, h, w) float32.
+    """
+    height, width = size
+    if image.shape[:2] != (height, width):
+        image = cv2.resize(image, (width, height), interpolation=cv2.INTER_AREA)
+    image = image.astype(np.float32) / 255.0
+    image = image - image.mean(axis=(0, 1), keepdims=True)
+    return image[None] if image.ndim == 2 else image.transpose(2, 0, 1)
 
 
 class PairDataset(Dataset):
@@ -115,14 +134,7 @@ class PairDataset(Dataset):
 
     def _image(self, record: PairRecord) -> tuple[np.ndarray, tuple[int, int]]:
         image = read_gray(record.image_file) if self.grayscale else read_color(record.image_file)
-        original = image.shape[:2]
-        height, width = self.image_size
-        if original != (height, width):
-            image = cv2.resize(image, (width, height), interpolation=cv2.INTER_AREA)
-        image = image.astype(np.float32) / 255.0
-        image = image - image.mean(axis=(0, 1), keepdims=True)
-        image = image[None] if image.ndim == 2 else image.transpose(2, 0, 1)
-        return image, original
+        return network_image(image, self.image_size), image.shape[:2]
 
     def sample_rng(self, index: int, epoch: int | None = None) -> np.random.Generator:
         """The generator of sample ``index``'s randomness in ``epoch`` (None: :attr:`epoch`)."""
