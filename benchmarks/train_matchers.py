@@ -40,6 +40,8 @@ RECORDS = ROOT / "benchmarks" / "results" / "train_records.json"
 README = ROOT / "benchmarks" / "README.md"
 PRESETS = ["matr_baseline", "strict_ds", "partial_ds", "partial_ds_dustbin", "chance"]
 METRICS = ("IR", "FMR", "RR", "PIR")
+# what a record keeps of each further pose (metrics.json's extra_poses): the pose-dependent metrics
+EXTRA_POSE_METRICS = ("RR", "RRE_deg", "RTE_m")
 # suffix of the records of a learned run's checkpoint evaluated with a random fine stage
 FINE_CHANCE = "+fine_chance"
 
@@ -119,13 +121,26 @@ def end_attempt(run_dir: Path, wall: float) -> int:
 
 def _record(dataset: str, split: str, preset: str, seed: int, budget: str, steps: int, wall: float, commit: str,
             run_dir: Path, command: list[str], metrics: dict[str, Any]) -> dict[str, Any]:
-    """One record of ``train_records.json`` from a run's metrics document."""
-    return {
+    """One record of ``train_records.json`` from a run's metrics document; a document with further poses
+    (``extra_poses``: the hinge's DPnP pose, ...) adds their overall numbers (:func:`extra_pose_numbers`)."""
+    record = {
         "dataset": dataset, "split": split, "preset": preset, "seed": seed, "budget": budget,
         "steps": steps, "wall_s": round(wall, 1), "machine": machine_info(), "git_commit": commit,
         "run_dir": str(run_dir.relative_to(ROOT)), "command": " ".join(command[1:]),
         **{m: metrics["overall"][m] for m in METRICS},
         "num_pairs": metrics["num_pairs"], "per_scene": metrics["per_scene"],
+    }
+    if metrics.get("extra_poses"):  # only then: the records of runs without further poses stay as they were
+        record["extra_poses"] = extra_pose_numbers(metrics)
+    return record
+
+
+def extra_pose_numbers(metrics: dict[str, Any]) -> dict[str, dict[str, float | None]]:
+    """``{key: {RR, RRE_deg, RTE_m}}``: the overall numbers of each further pose of a metrics document
+    (``extra_poses`` of ``metrics.json``), empty without one."""
+    return {
+        key: {m: entry["overall"].get(m) for m in EXTRA_POSE_METRICS}
+        for key, entry in (metrics.get("extra_poses") or {}).items()
     }
 
 

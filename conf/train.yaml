@@ -19,6 +19,9 @@ task_name: train
 seed: 0
 # a checkpoint to resume from; when null and <run dir>/checkpoints/last.ckpt exists, training resumes from it
 ckpt_path: null
+# a trained checkpoint whose weights start this run (fine-tuning: a fresh optimizer and step counter); stages
+# whose class differs from the checkpoint's keep their initialization. A resumed run ignores it.
+init_weights: null
 test_after_fit: true
 # RANSAC iterations of the final test (the protocol's 50000)
 test_ransac_iterations: ${protocol.ransac_iterations}

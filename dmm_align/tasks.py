@@ -100,6 +100,54 @@ def load_model_from_checkpoint(path: str | Path, fine_chance_seed: int | None = 
     return model.eval()
 
 
+def initialize_from_checkpoint(model: RegistrationModule, path: str | Path) -> list[str]:
+    """Loads a trained checkpoint's weights into a freshly built model: the start of a fine-tuning run (the
+    optimizer, schedulers and step counter start anew; the file is read without running code).
+
+    A stage whose class is the checkpoint's must take its weights whole; a stage of another class (a hinge
+    added to a trained matcher, say) keeps its initialization and the checkpoint's weights of it are left
+    out.
+
+    Returns:
+        The names of the stages left at their initialization.
+
+    Raises:
+        CheckpointError: naming the file, when it is no dmm-align checkpoint or a stage's weights do not fit.
+    """
+    path = Path(path)
+    checkpoint = read_checkpoint(path)
+    if CONFIG_KEY not in checkpoint or "state_dict" not in checkpoint:
+        raise CheckpointError(f"{path}: init_weights needs a dmm-align checkpoint (a config and weights)")
+    version = checkpoint_version(checkpoint)
+    stored = migrate_config(checkpoint[CONFIG_KEY], version)["model"]
+    current = (model.run_config or {}).get("model", {})
+    fresh = [
+        name for name, _ in model.named_children()
+        if _stage_target(current.get(name)) != _stage_target(stored.get(name))
+    ]
+    state_dict = {
+        key: value for key, value in migrate_state_dict(checkpoint["state_dict"], version).items()
+        if key.split(".", 1)[0] not in fresh
+    }
+    try:
+        result = model.load_state_dict(state_dict, strict=False)
+    except RuntimeError as error:
+        raise CheckpointError(f"{path}: init_weights: the checkpoint's weights do not fit this model: {error}") from None
+    missing = [key for key in result.missing_keys if key.split(".", 1)[0] not in fresh]
+    if missing or result.unexpected_keys:
+        raise CheckpointError(
+            f"{path}: init_weights: the checkpoint's weights do not fit this model's stages of the same class "
+            f"(missing {sorted(missing)}, unexpected {sorted(result.unexpected_keys)})"
+        )
+    model.initialized_from = str(path)
+    return fresh
+
+
+def _stage_target(config: Any) -> Any:
+    """A stage config's ``_target_`` (its class), None without one."""
+    return config.get("_target_") if isinstance(config, dict) else None
+
+
 def _with_fine_chance(
     config: dict[str, Any], state_dict: dict[str, torch.Tensor], seed: int, path: Path
 ) -> tuple[dict[str, Any], dict[str, torch.Tensor]]:
@@ -265,6 +313,9 @@ def train(cfg: DictConfig) -> dict[str, Any]:
     if resume is None and last.is_file():
         resume = str(last)
         log.info("resuming from %s", last)
+    if resume is None and cfg.get("init_weights"):
+        fresh = initialize_from_checkpoint(model, cfg.init_weights)
+        log.info("weights from %s (stages at their initialization: %s)", cfg.init_weights, ", ".join(fresh) or "none")
     loggers = _training_loggers(cfg, resuming=resume is not None and Path(resume) == last)
     try:
         with _quiet_lightning():
@@ -276,7 +327,8 @@ def train(cfg: DictConfig) -> dict[str, Any]:
                     # a run that stops on max_steps mid-epoch has not validated its final weights yet
                     trainer.validate(model, datamodule=datamodule, verbose=False)
                 if "val" in metrics.summaries and trainer.is_global_zero:
-                    write_metrics_json(run_dir / "metrics_val.json", metrics.summaries["val"], split="val")
+                    write_metrics_json(run_dir / "metrics_val.json", metrics.summaries["val"], split="val",
+                                       extra_poses=metrics.extra_summaries.get("val"))
                 if not cfg.get("test_after_fit", True):
                     return metrics.summaries.get("val", {})
                 _set_test_iterations(model, cfg.get("test_ransac_iterations"))
@@ -323,7 +375,8 @@ def evaluate(cfg: DictConfig) -> dict[str, Any]:
                     return metrics.summaries["test"]
                 trainer.validate(model, datamodule=datamodule, verbose=False)
                 if trainer.is_global_zero:
-                    write_metrics_json(run_dir / "metrics_val.json", metrics.summaries["val"], split="val")
+                    write_metrics_json(run_dir / "metrics_val.json", metrics.summaries["val"], split="val",
+                                       extra_poses=metrics.extra_summaries.get("val"))
                 return metrics.summaries["val"]
     finally:
         _finish_loggers(loggers)

@@ -111,12 +111,16 @@ class Correspondences:
         points: (K, 3) points in the cloud frame.
         weights: (K,) non-negative confidence per correspondence.
         batch_index: (K,) sample each correspondence belongs to.
+        entries: (K, 3) long (patch pair, row, column) of each correspondence's entry in the local
+            assignment it was extracted from, so that later stages can read both sides' features there;
+            None when it came from elsewhere (the oracle, chance, a user's matches).
     """
 
     pixels: Tensor
     points: Tensor
     weights: Tensor
     batch_index: Tensor
+    entries: Tensor | None = None
 
     def __post_init__(self) -> None:
         count = self.pixels.shape[0]
@@ -127,6 +131,8 @@ class Correspondences:
             )
         if self.weights.shape != (count,) or self.batch_index.shape != (count,):
             raise ValueError("Correspondences need weights (K,) and batch_index (K,)")
+        if self.entries is not None and self.entries.shape != (count, 3):
+            raise ValueError(f"Correspondences need entries (K, 3) or None; got {tuple(self.entries.shape)}")
 
     def __len__(self) -> int:
         return int(self.pixels.shape[0])
@@ -134,11 +140,12 @@ class Correspondences:
     def of_sample(self, index: int) -> Correspondences:
         """The correspondences of sample ``index``."""
         mask = self.batch_index == index
-        return Correspondences(self.pixels[mask], self.points[mask], self.weights[mask], self.batch_index[mask])
+        entries = None if self.entries is None else self.entries[mask]
+        return Correspondences(self.pixels[mask], self.points[mask], self.weights[mask], self.batch_index[mask], entries)
 
     def detach(self) -> Correspondences:
         return Correspondences(
-            self.pixels.detach(), self.points.detach(), self.weights.detach(), self.batch_index
+            self.pixels.detach(), self.points.detach(), self.weights.detach(), self.batch_index, self.entries
         )
 
     @staticmethod
@@ -152,11 +159,14 @@ class Correspondences:
 
     @staticmethod
     def cat(parts: list[Correspondences]) -> Correspondences:
+        """Concatenated; entries are kept only when every part has them."""
+        entries = [p.entries for p in parts]
         return Correspondences(
             torch.cat([p.pixels for p in parts]),
             torch.cat([p.points for p in parts]),
             torch.cat([p.weights for p in parts]),
             torch.cat([p.batch_index for p in parts]),
+            torch.cat(entries) if parts and all(e is not None for e in entries) else None,
         )
 
 

@@ -9,7 +9,7 @@ from typing import Any
 import lightning as L
 
 from dmm_align.metrics.registration import THRESHOLD_PRESETS, get_thresholds
-from dmm_align.metrics.report import write_metrics_json, write_metrics_markdown
+from dmm_align.metrics.report import EXTRA_POSE_METRICS, write_metrics_json, write_metrics_markdown
 from dmm_align.metrics.torchmetrics_ import RegistrationMetrics, RegistrationSummary
 from dmm_align.types import StepOutput
 
@@ -23,13 +23,21 @@ class RegistrationMetricsCallback(L.Callback):
     (``"val"``, ``"test"``; the sanity-check run goes to ``"sanity_check"``). After the test epoch,
     ``metrics.json`` and ``metrics.md`` are written into ``write_dir`` (rank 0) when it is set.
 
+    Every further pose of the step outputs (``StepOutput.extra_poses``, e.g. the hinge's DPnP pose under
+    ``"dpnp"``) is evaluated beside the protocol pose by its own :class:`RegistrationMetrics`, created on the
+    first step output of an epoch that has the key; it logs ``{stage}/{RR,RRE_deg,RTE_m}_{key}`` (IR, FMR
+    and PIR do not depend on the pose), its summary is kept in :attr:`extra_summaries` (``[stage][key]``,
+    :meth:`summary_for`) and the test epoch writes it into ``metrics.json`` under ``extra_poses``. Every step
+    output of a stage's epoch must carry the same keys, so that each pose is measured on the same pairs.
+
     Args:
         thresholds: a threshold preset name (``"matr"``, ``"diff2i2p"``) or ``{inlier_m, fmr_ratio, rmse_m}``
             (the config passes the ``protocol`` node's).
         mask_invalid_depth: leave correspondences without valid query depth out of IR (default: outliers).
         write_dir: folder for the test-stage ``metrics.json`` / ``metrics.md``; nothing is written when None.
         max_depth: query depths above this (metres) are invalid.
-        pose_key: evaluate ``StepOutput.extra_poses[pose_key]`` instead of ``StepOutput.pose``.
+        pose_key: evaluate ``StepOutput.extra_poses[pose_key]`` instead of ``StepOutput.pose`` (that key is
+            then the main pose and not reported again among the further poses).
     """
 
     def __init__(
@@ -50,24 +58,63 @@ class RegistrationMetricsCallback(L.Callback):
         self.max_depth = float(max_depth)
         self.pose_key = pose_key
         self.summaries: dict[str, RegistrationSummary] = {}
+        self.extra_summaries: dict[str, dict[str, RegistrationSummary]] = {}
         self._metrics: dict[str, RegistrationMetrics] = {}
+        # per stage, one metric per further pose key; kept across epochs (reset at each epoch end like the
+        # main one), so "seen this epoch" is a metric with updates
+        self._extra_metrics: dict[str, dict[str, RegistrationMetrics]] = {}
 
-    def summary_for(self, stage: str) -> RegistrationSummary:
-        """The last summary of ``stage`` ("val", "test" or "sanity_check")."""
+    def summary_for(self, stage: str, pose_key: str | None = None) -> RegistrationSummary:
+        """The last summary of ``stage`` ("val", "test" or "sanity_check"): of the main pose, or of the
+        further pose ``pose_key`` (a key of ``StepOutput.extra_poses``)."""
         if stage not in self.summaries:
             have = ", ".join(sorted(self.summaries)) or "none"
             raise KeyError(f"no registration summary for stage {stage!r}; have: {have}")
-        return self.summaries[stage]
+        if pose_key is None:
+            return self.summaries[stage]
+        extras = self.extra_summaries.get(stage, {})
+        if pose_key not in extras:
+            have = ", ".join(sorted(extras)) or "none"
+            raise KeyError(f"no registration summary of the pose {pose_key!r} for stage {stage!r}; "
+                           f"have: {have}")
+        return extras[pose_key]
 
-    def _metric(self, stage: str, pl_module: L.LightningModule) -> RegistrationMetrics:
-        if stage not in self._metrics:
-            self._metrics[stage] = RegistrationMetrics(
-                self.thresholds, self.mask_invalid_depth, self.max_depth, self.pose_key
-            )
-        metric = self._metrics[stage]
+    def _new_metric(self, pose_key: str | None) -> RegistrationMetrics:
+        return RegistrationMetrics(self.thresholds, self.mask_invalid_depth, self.max_depth, pose_key)
+
+    @staticmethod
+    def _on_device(metric: RegistrationMetrics, pl_module: L.LightningModule) -> RegistrationMetrics:
         if metric.device != pl_module.device:
             metric.to(pl_module.device)
         return metric
+
+    def _metric(self, stage: str, pl_module: L.LightningModule) -> RegistrationMetrics:
+        if stage not in self._metrics:
+            self._metrics[stage] = self._new_metric(self.pose_key)
+        return self._on_device(self._metrics[stage], pl_module)
+
+    def _extra_keys(self, outputs: StepOutput) -> list[str]:
+        """The further pose keys of a step output, sorted (every rank then computes them in one order)."""
+        return sorted(key for key in outputs.extra_poses if key != self.pose_key)
+
+    def _check_extra_keys(self, stage: str, keys: list[str], steps_so_far: int) -> None:
+        """Raises ValueError when a step output's further poses differ from the earlier ones of the epoch:
+        a pose measured on fewer pairs than the protocol pose would not be comparable with it."""
+        seen = {key for key, metric in self._extra_metrics.get(stage, {}).items() if metric.update_count > 0}
+        missing = sorted(seen - set(keys))
+        if missing:
+            raise ValueError(
+                f"a {stage} step output has no extra pose {', '.join(map(repr, missing))} although "
+                f"earlier step outputs of this {stage} epoch had it (its extra_poses keys: "
+                f"{', '.join(keys) or 'none'}); every step of an epoch must return the same extra poses"
+            )
+        late = sorted(set(keys) - seen)
+        if late and steps_so_far > 0:
+            raise ValueError(
+                f"a {stage} step output has the extra pose {', '.join(map(repr, late))} that the "
+                f"{steps_so_far} earlier step output(s) of this {stage} epoch did not have; every step of "
+                f"an epoch must return the same extra poses"
+            )
 
     def _update(self, stage: str, pl_module: L.LightningModule, outputs: Any) -> None:
         if not isinstance(outputs, StepOutput):
@@ -75,7 +122,15 @@ class RegistrationMetricsCallback(L.Callback):
                 f"RegistrationMetricsCallback needs the {stage} step to return a StepOutput; "
                 f"got {type(outputs).__name__}"
             )
-        self._metric(stage, pl_module).update(outputs)
+        main = self._metric(stage, pl_module)
+        keys = self._extra_keys(outputs)
+        self._check_extra_keys(stage, keys, main.update_count)  # before any update: no half-counted step
+        main.update(outputs)
+        extras = self._extra_metrics.setdefault(stage, {})
+        for key in keys:
+            if key not in extras:
+                extras[key] = self._new_metric(key)
+            self._on_device(extras[key], pl_module).update(outputs)
 
     def _finish(
         self, stage: str, trainer: L.Trainer, pl_module: L.LightningModule
@@ -85,11 +140,26 @@ class RegistrationMetricsCallback(L.Callback):
             return None
         summary = metric.compute()
         metric.reset()
-        self.summaries["sanity_check" if trainer.sanity_checking else stage] = summary
+        extras = self._finish_extras(stage)
+        slot = "sanity_check" if trainer.sanity_checking else stage
+        self.summaries[slot] = summary
+        # replaced as a whole: a pose the model no longer returns must not linger from an earlier epoch
+        self.extra_summaries[slot] = extras
         logs = {f"{stage}/{name}": value for name, value in summary["overall"].items() if value is not None}
+        logs |= _extra_logs(stage, extras)
         if logs:
             pl_module.log_dict(logs, sync_dist=True)
         return summary
+
+    def _finish_extras(self, stage: str) -> dict[str, RegistrationSummary]:
+        """Summaries of the further poses seen in this epoch of ``stage``, by key; their metrics are reset."""
+        summaries: dict[str, RegistrationSummary] = {}
+        for key, metric in sorted(self._extra_metrics.get(stage, {}).items()):
+            if metric.update_count == 0:
+                continue
+            summaries[key] = metric.compute()
+            metric.reset()
+        return summaries
 
     def on_validation_batch_end(
         self,
@@ -122,6 +192,18 @@ class RegistrationMetricsCallback(L.Callback):
             return
         source = summary["pose_source"] or "unknown"
         skips = getattr(getattr(trainer, "datamodule", None), "skips", None)
+        extras = self.extra_summaries.get("test") or None  # None: no extra_poses key, the file as before
         write_metrics_json(self.write_dir / "metrics.json", summary, split="test", pose_source=source,
-                           data_skips=skips("test") if skips is not None else None)
-        write_metrics_markdown(self.write_dir / "metrics.md", summary, split="test", pose_source=source)
+                           data_skips=skips("test") if skips is not None else None, extra_poses=extras)
+        write_metrics_markdown(self.write_dir / "metrics.md", summary, split="test", pose_source=source,
+                               extra_poses=extras)
+
+
+def _extra_logs(stage: str, extras: Mapping[str, RegistrationSummary]) -> dict[str, float]:
+    """``{stage}/{RR,RRE_deg,RTE_m}_{key}`` of each further pose's overall values, the undefined left out."""
+    return {
+        f"{stage}/{name}_{key}": value
+        for key, summary in extras.items()
+        for name in EXTRA_POSE_METRICS
+        if (value := summary["overall"][name]) is not None
+    }

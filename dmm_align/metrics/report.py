@@ -7,10 +7,19 @@
      "overall": {"IR", "FMR", "RR", "PIR", "RRE_deg", "RTE_m"},
      "per_scene": {scene: {"IR", "FMR", "RR", "PIR", "RRE_deg", "RTE_m", "num_pairs"}},
      "num_pairs": N, "num_failed": F,
-     "data": {"skipped_frames", "dropped_fragments", "skipped", "dropped"}}
+     "data": {"skipped_frames", "dropped_fragments", "skipped", "dropped"},
+     "extra_poses": {key: {"pose_source": "dpnp",
+                           "overall": {"RR", "RRE_deg", "RTE_m"},
+                           "per_scene": {scene: {"RR", "RRE_deg", "RTE_m"}}}}}
 
 ``data`` says what ``prepare`` skipped in the evaluated split's index (``on_bad_frame=skip``): the bad
 frames and the fragments they dropped, so a number computed on fewer pairs says so.
+
+``extra_poses`` (optional, additive to schema 1) holds the further poses the model produced beside the
+protocol pose (``StepOutput.extra_poses``, e.g. the hinge's differentiable PnP under ``"dpnp"``), each
+evaluated on the same pairs and correspondences. Only the pose-dependent metrics are kept (IR, FMR and PIR
+are those of ``overall``); ``per_scene`` has the same scenes as the top level. The key is absent when the
+model produced no further pose, so such a file is the same as one written before the key existed.
 
 Fractions are in [0, 1]; undefined values (PIR without patches, RRE/RTE without a registered pair) are null.
 """
@@ -28,22 +37,29 @@ from typing import Any
 from dmm_align.metrics.torchmetrics_ import METRIC_NAMES
 
 __all__ = [
+    "EXTRA_POSE_METRICS",
     "METRICS_SCHEMA",
+    "extra_poses_to_dict",
     "summary_to_dict",
     "write_metrics_json",
     "read_metrics_json",
     "write_metrics_markdown",
     "markdown_table",
+    "extra_poses_table",
     "rich_table",
 ]
 
 METRICS_SCHEMA = 1
 _TOP_KEYS = (
     "schema", "split", "pose_source", "correspondences", "thresholds", "overall", "per_scene", "num_pairs",
-    "num_failed", "data",
+    "num_failed", "data", "extra_poses",
 )
-_OPTIONAL_KEYS = {"correspondences", "data"}  # absent from files written before they were recorded
+# absent from files written before they were recorded; extra_poses also from runs without further poses
+_OPTIONAL_KEYS = {"correspondences", "data", "extra_poses"}
 _PERCENT = ("IR", "FMR", "RR", "PIR")
+EXTRA_POSE_METRICS: tuple[str, ...] = ("RR", "RRE_deg", "RTE_m")
+"""The metrics ``extra_poses`` reports per pose: those that depend on the pose (IR, FMR, PIR do not)."""
+_EXTRA_POSE_KEYS = ("pose_source", "overall", "per_scene")
 
 
 def _clean(value: Any) -> Any:
@@ -55,14 +71,44 @@ def _clean(value: Any) -> Any:
     return value
 
 
+def _pose_metrics(values: Mapping[str, Any]) -> dict[str, Any]:
+    """The pose-dependent metrics (:data:`EXTRA_POSE_METRICS`) of an ``overall`` or ``per_scene`` entry."""
+    return {key: values.get(key) for key in EXTRA_POSE_METRICS}
+
+
+def extra_poses_to_dict(extra_poses: Mapping[str, Mapping[str, Any]]) -> dict[str, Any]:
+    """The ``extra_poses`` section of ``metrics.json``: per pose key, its solver and its RR / RRE / RTE.
+
+    Args:
+        extra_poses: ``{key: summary}``, each a :class:`RegistrationSummary` of that pose or an
+            ``extra_poses`` entry of a document (so a read document re-renders unchanged).
+
+    Returns:
+        ``{key: {"pose_source", "overall": {RR, RRE_deg, RTE_m}, "per_scene": {scene: {...}}}}``, keys sorted.
+    """
+    return {str(key): _extra_pose_entry(extra_poses[key]) for key in sorted(extra_poses)}
+
+
+def _extra_pose_entry(summary: Mapping[str, Any]) -> dict[str, Any]:
+    """One ``extra_poses`` entry: the pose's solver, its overall and per-scene RR / RRE / RTE."""
+    return {
+        "pose_source": summary.get("pose_source") or "unknown",  # as the protocol pose's, never null
+        "overall": _pose_metrics(summary["overall"]),
+        "per_scene": {scene: _pose_metrics(values) for scene, values in summary["per_scene"].items()},
+    }
+
+
 def summary_to_dict(
     summary: Mapping[str, Any],
     split: str | None = None,
     pose_source: str | None = None,
     data_skips: Mapping[str, list[str]] | None = None,
+    extra_poses: Mapping[str, Mapping[str, Any]] | None = None,
 ) -> dict[str, Any]:
     """The ``metrics.json`` document of a summary (a :class:`RegistrationSummary` or such a document);
-    ``data_skips`` (``{"skipped", "dropped"}`` messages, :meth:`PairDataModule.skips`) fills ``data``."""
+    ``data_skips`` (``{"skipped", "dropped"}`` messages, :meth:`PairDataModule.skips`) fills ``data``;
+    ``extra_poses`` (``{key: summary}`` of the further poses, :func:`extra_poses_to_dict`) fills
+    ``extra_poses``, which is left out when there is none (the document's own when None)."""
     source = dict(summary)
     overall = {key: source["overall"].get(key) for key in METRIC_NAMES}
     per_scene = {
@@ -81,6 +127,9 @@ def summary_to_dict(
         "num_failed": int(source["num_failed"]),
         "data": _data_document(data_skips if data_skips is not None else source.get("data")),
     }
+    extras = extra_poses if extra_poses is not None else source.get("extra_poses")
+    if extras:  # absent rather than empty: a run without further poses writes the same file as before
+        document["extra_poses"] = extra_poses_to_dict(extras)
     return _clean(document)
 
 
@@ -113,6 +162,7 @@ def write_metrics_json(
     split: str,
     pose_source: str | None = None,
     data_skips: Mapping[str, list[str]] | None = None,
+    extra_poses: Mapping[str, Mapping[str, Any]] | None = None,
 ) -> Path:
     """Writes ``metrics.json`` atomically (temporary file + ``os.replace``) and returns its path.
 
@@ -122,20 +172,34 @@ def write_metrics_json(
         split: dataset split evaluated ("test", "val", ...).
         pose_source: solver of the evaluated poses; the summary's own when None.
         data_skips: what prepare skipped in the evaluated split's index (``data`` in the file).
+        extra_poses: ``{key: summary}`` of the further poses (``extra_poses`` in the file; none: no key).
     """
     path = Path(path)
-    document = summary_to_dict(summary, split, pose_source, data_skips)
+    document = summary_to_dict(summary, split, pose_source, data_skips, extra_poses)
     _atomic_write(path, json.dumps(document, indent=2, allow_nan=False) + "\n")
     return path
 
 
 def read_metrics_json(path: str | os.PathLike[str]) -> dict[str, Any]:
-    """Reads a ``metrics.json`` and checks its schema (raises ValueError on a mismatch)."""
+    """Reads a ``metrics.json`` and checks its schema (raises ValueError on a mismatch); ``extra_poses`` is
+    optional, and checked where present."""
     document = json.loads(Path(path).read_text(encoding="utf-8"))
     required = set(_TOP_KEYS) - _OPTIONAL_KEYS
     if document.get("schema") != METRICS_SCHEMA or not required <= set(document) <= set(_TOP_KEYS):
         raise ValueError(f"{path}: not a schema-{METRICS_SCHEMA} metrics.json (keys {list(document)})")
+    _check_extra_poses(path, document.get("extra_poses"))
     return document
+
+
+def _check_extra_poses(path: str | os.PathLike[str], extras: Any) -> None:
+    """Raises ValueError unless ``extras`` is None or ``{key: {"pose_source", "overall", "per_scene"}}``."""
+    if extras is None:
+        return
+    entries_ok = isinstance(extras, dict) and all(
+        isinstance(entry, dict) and set(entry) == set(_EXTRA_POSE_KEYS) for entry in extras.values()
+    )
+    if not entries_ok:
+        raise ValueError(f"{path}: extra_poses must map each pose key to {{{', '.join(_EXTRA_POSE_KEYS)}}}")
 
 
 def _format(key: str, value: Any) -> str:
@@ -188,16 +252,43 @@ def _caption(document: Mapping[str, Any]) -> str:
     return "; ".join(parts)
 
 
+_EXTRA_HEADERS = ("Pose", "Source", "RR (%)", "RRE (deg)", "RTE (m)")
+
+
+def extra_poses_table(document: Mapping[str, Any]) -> str:
+    """A Markdown table of the overall RR / RRE / RTE of the protocol pose (first row) and of each further
+    pose of a ``metrics.json`` document; empty when it has no ``extra_poses``."""
+    extras = document.get("extra_poses") or {}
+    if not extras:
+        return ""
+    named = [("protocol", document.get("pose_source"), document["overall"])]
+    named += [(key, entry["pose_source"], entry["overall"]) for key, entry in extras.items()]
+    rows = [
+        [key, str(source), *(_format(name, overall[name]) for name in EXTRA_POSE_METRICS)]
+        for key, source, overall in named
+    ]
+    rule = "|" + "|".join(["---", "---"] + ["---:"] * len(EXTRA_POSE_METRICS)) + "|"
+    lines = ["| " + " | ".join(_EXTRA_HEADERS) + " |", rule, *("| " + " | ".join(row) + " |" for row in rows)]
+    return "\n".join(lines) + "\n"
+
+
 def write_metrics_markdown(
     path: str | os.PathLike[str],
     summary: Mapping[str, Any],
     split: str,
     pose_source: str | None = None,
+    extra_poses: Mapping[str, Mapping[str, Any]] | None = None,
 ) -> Path:
-    """Writes ``metrics.md`` (a caption with the protocol, then :func:`markdown_table`) atomically."""
+    """Writes ``metrics.md`` (a caption with the protocol, then :func:`markdown_table`) atomically; with
+    ``extra_poses`` (``{key: summary}``) a section with :func:`extra_poses_table` follows."""
     path = Path(path)
-    document = summary_to_dict(summary, split, pose_source)
+    document = summary_to_dict(summary, split, pose_source, extra_poses=extra_poses)
     text = f"# Registration metrics\n\n{_caption(document)}\n\n{markdown_table(document)}"
+    if "extra_poses" in document:  # without further poses the file is unchanged
+        text += (
+            "\n## Further poses\n\nOverall (mean over scenes) on the same pairs and correspondences; "
+            f"IR, FMR and PIR do not depend on the pose.\n\n{extra_poses_table(document)}"
+        )
     _atomic_write(path, text)
     return path
 

@@ -94,6 +94,7 @@ class HingeInput:
         initial_pose: the previous round's pose, a warm start (None in round 0).
         pose_needed: whether a later stage reads this round's pose (the next round's geometry, the
             teacher); a hinge solves no pose that nothing reads unless its own loss needs one.
+        step: the optimizer steps taken so far (for warm-ups of training-only losses).
     """
 
     batch: PairBatch
@@ -102,6 +103,7 @@ class HingeInput:
     correspondences: Correspondences
     initial_pose: PoseEstimate | None
     pose_needed: bool
+    step: int = 0
 
 
 @dataclass(frozen=True)

@@ -102,6 +102,7 @@ class RegistrationModule(L.LightningModule):
         self.preset_name = name
         self.run_config: dict[str, Any] | None = None
         self.last_validated_step = -1
+        self.initialized_from: str | None = None
 
     @property
     def is_trainable(self) -> bool:
@@ -178,7 +179,7 @@ class RegistrationModule(L.LightningModule):
             correspondences = self.extraction(assignment, batch)
         initial = None if previous is None else previous.hinge.pose
         with stage_range("hinge"):
-            hinge = self.hinge(HingeInput(batch, feats, assignment, correspondences, initial, pose_needed))
+            hinge = self.hinge(HingeInput(batch, feats, assignment, correspondences, initial, pose_needed, self.global_step))
         state = None
         if pose_needed and hinge.pose is not None:
             with stage_range("geometry"):
@@ -289,7 +290,8 @@ class RegistrationModule(L.LightningModule):
         calibrate = getattr(self.point_backbone, "calibrate", None)
         # a run resumed from a checkpoint has its calibrated caps in the checkpoint (Lightning restores the
         # step counter only after this hook, so global_step is still 0 here)
-        resuming = self.trainer.ckpt_path is not None
+        # and a fine-tuned one has them from the checkpoint it started from
+        resuming = self.trainer.ckpt_path is not None or self.initialized_from is not None
         if not (self.calibrate_neighbors and calibrate is not None and self.global_step == 0 and not resuming):
             return
         dataset = self.trainer.datamodule.dataset("train")

@@ -81,6 +81,7 @@ class BestPerRow(Extraction):
             points=assignment.points[pair, col],
             weights=weight,
             batch_index=assignment.pair_batch[pair],
+            entries=torch.stack([pair, row, col], dim=1),
         )
 
 
