@@ -125,10 +125,15 @@ class _ClipGradientNorm(torch.autograd.Function):
             return (None, *grads)
         batch = present[0].shape[0]
         squared = sum(g.reshape(batch, -1).square().sum(1) for g in present)
+        finite = torch.isfinite(squared)
         scale = (ctx.max_norm / (squared.sqrt() + 1e-12)).clamp(max=1.0)
-        scale = torch.where(torch.isfinite(scale), scale, torch.zeros_like(scale))
-        clipped = tuple(None if g is None else g * scale.reshape(batch, *([1] * (g.dim() - 1))) for g in grads)
-        return (None, *clipped)
+
+        def clip(g: Tensor) -> Tensor:
+            shape = (batch, *([1] * (g.dim() - 1)))
+            # a sample with a non-finite gradient gets none (NaN * 0 would still be NaN)
+            return torch.where(finite.reshape(shape), g * scale.reshape(shape), torch.zeros_like(g))
+
+        return (None, *(None if g is None else clip(g) for g in grads))
 
 
 def clip_gradient_norm(max_norm: float | None, *tensors: Tensor) -> tuple[Tensor, ...]:

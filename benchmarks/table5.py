@@ -1,0 +1,136 @@
+"""Table 5 (the differentiable hinge) from the training records, beside the paper's numbers.
+
+    python benchmarks/table5.py                      # tables from benchmarks/results/train_records.json
+    python benchmarks/table5.py --budget bench_redkitchen_table5 --dataset redkitchen
+
+The rows are trained by ``benchmarks/train_matchers.py`` (one budget, every row, each seed fine-tuning its own
+trained partial_ds_dustbin checkpoint: ``conf/experiment/bench_redkitchen_table5.yaml``):
+
+    python benchmarks/train_matchers.py --dataset redkitchen --budget bench_redkitchen_table5 \\
+        --presets partial_ds_dustbin hinge_offset3d hinge_offset3d_2d hinge_offset3d_2d_uncertainty \\
+        --seeds 0 --no-fine-chance init_weights=<seed 0's partial_ds_dustbin last.ckpt>
+
+IR / FMR / RR are the protocol's (PnP-RANSAC on the final correspondences); "RR (DPnP)" is the hinge's own
+pose on the same pairs (``metrics.json``'s ``extra_poses.dpnp``), absent for the row without a hinge. These
+rows are interim: they switch the axes that exist (partial DS + dustbin, no matrix diffusion, no teacher), so
+they are not the paper's rows, whose numbers (7-Scenes, the full model's other axes on) stand beside them for
+reference. Writes ``benchmarks/results/table5.{json,md}``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+from pathlib import Path
+from typing import Any
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import ROOT, markdown_table, write_json  # noqa: E402
+
+RECORDS = ROOT / "benchmarks" / "results" / "train_records.json"
+OUT = ROOT / "benchmarks" / "results" / "table5"
+
+ROWS = (
+    ("Without hinge", "partial_ds_dustbin", {"IR": 53.2, "FMR": 92.1, "RR": 83.8}),
+    ("+ 3D offset", "hinge_offset3d", {"IR": 53.7, "FMR": 92.2, "RR": 84.7}),
+    ("+ 3D offset + 2D offset", "hinge_offset3d_2d", {"IR": 54.1, "FMR": 92.4, "RR": 85.5}),
+    ("+ 3D + 2D offset + uncertainty weighting", "hinge_offset3d_2d_uncertainty", {"IR": 54.5, "FMR": 92.5, "RR": 86.2}),
+)
+"""(row, preset, the paper's Table 5 numbers on 7-Scenes in %)."""
+
+
+def _runs(records: list[dict[str, Any]], dataset: str, budget: str, preset: str) -> list[dict[str, Any]]:
+    """The test records of one preset, one per seed (the last one recorded), by seed."""
+    chosen: dict[int, dict[str, Any]] = {}
+    for record in records:
+        if (record.get("dataset"), record.get("budget"), record.get("preset"), record.get("split")) == (
+            dataset, budget, preset, "test"
+        ):
+            chosen[int(record["seed"])] = record
+    return [chosen[seed] for seed in sorted(chosen)]
+
+
+def _dpnp_rr(record: dict[str, Any]) -> float | None:
+    return ((record.get("extra_poses") or {}).get("dpnp") or {}).get("RR")
+
+
+def _cell(values: list[float | None]) -> str:
+    """'mean +- std (s0 / s1 ...)' in %; '-' without values."""
+    present = [v for v in values if v is not None]
+    if not present:
+        return "-"
+    each = " / ".join("-" if v is None else f"{100 * v:.1f}" for v in values)
+    if len(present) == 1:
+        return f"{100 * present[0]:.1f} ({each})"
+    return f"{100 * statistics.mean(present):.1f} +- {100 * statistics.stdev(present):.1f} ({each})"
+
+
+def table(records: list[dict[str, Any]], dataset: str, budget: str) -> dict[str, Any]:
+    """The rows with their per-seed metrics and the paper's numbers."""
+    rows = []
+    for name, preset, paper in ROWS:
+        runs = _runs(records, dataset, budget, preset)
+        rows.append({
+            "row": name,
+            "preset": preset,
+            "seeds": [int(r["seed"]) for r in runs],
+            "num_pairs": sorted({int(r["num_pairs"]) for r in runs}),
+            "IR": [r["IR"] for r in runs],
+            "FMR": [r["FMR"] for r in runs],
+            "RR": [r["RR"] for r in runs],
+            "RR_dpnp": [_dpnp_rr(r) for r in runs],
+            "wall_s": [r.get("wall_s") for r in runs],
+            "git_commit": sorted({str(r.get("git_commit")) for r in runs}),
+            "paper": paper,
+        })
+    return {"dataset": dataset, "budget": budget, "rows": rows}
+
+
+def markdown(result: dict[str, Any]) -> str:
+    headers = ["Hinge variant", "preset", "IR (%)", "FMR (%)", "RR (%)", "RR DPnP (%)", "paper IR / FMR / RR"]
+    body = []
+    for row in result["rows"]:
+        paper = row["paper"]
+        body.append([
+            row["row"], f"`{row['preset']}`", _cell(row["IR"]), _cell(row["FMR"]), _cell(row["RR"]),
+            _cell(row["RR_dpnp"]), f"{paper['IR']} / {paper['FMR']} / {paper['RR']} (paper)",
+        ])
+    seeds = sorted({s for row in result["rows"] for s in row["seeds"]})
+    pairs = sorted({n for row in result["rows"] for n in row["num_pairs"]})
+    commits = sorted({c for row in result["rows"] for c in row["git_commit"]})
+    lines = [
+        "# Table 5: the differentiable hinge (interim rows)",
+        "",
+        f"{result['dataset']}, budget `{result['budget']}`, seeds {', '.join(map(str, seeds)) or '-'}, "
+        f"{'/'.join(map(str, pairs)) or '-'} test pairs, commits {', '.join(commits) or '-'}. Each cell: mean +- std "
+        "over seeds (each seed's value). RR: PnP-RANSAC (the protocol); RR DPnP: the hinge's own pose. The "
+        "paper's numbers are its Table 5 on 7-Scenes with every other axis of the full model on; these rows "
+        "switch only the axes that exist (partial DS + dustbin, no matrix diffusion, no teacher).",
+        "",
+        "`python benchmarks/table5.py` (from `benchmarks/results/train_records.json`)",
+        "",
+        markdown_table(headers, body),
+    ]
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--dataset", default="redkitchen")
+    parser.add_argument("--budget", default="bench_redkitchen_table5")
+    parser.add_argument("--records", type=Path, default=RECORDS, help="the training records (JSON list)")
+    args = parser.parse_args(argv)
+    if not args.records.is_file():
+        parser.error(f"{args.records}: no training records")
+    records = json.loads(args.records.read_text())
+    result = table(records, args.dataset, args.budget)
+    write_json(OUT.with_suffix(".json"), result)
+    OUT.with_suffix(".md").write_text(markdown(result))
+    print(markdown(result))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
