@@ -122,7 +122,9 @@ def end_attempt(run_dir: Path, wall: float) -> int:
 def _record(dataset: str, split: str, preset: str, seed: int, budget: str, steps: int, wall: float, commit: str,
             run_dir: Path, command: list[str], metrics: dict[str, Any]) -> dict[str, Any]:
     """One record of ``train_records.json`` from a run's metrics document; a document with further poses
-    (``extra_poses``: the hinge's DPnP pose, ...) adds their overall numbers (:func:`extra_pose_numbers`)."""
+    (``extra_poses``: the hinge's DPnP pose, ...) adds their overall numbers (:func:`extra_pose_numbers`), and
+    one whose per-pair file exists (schema 2: ``pairs``, the test split) adds ``pairs_file``, its path relative
+    to ``run_dir`` (``pairs.jsonl``; ``benchmarks/compare.py`` reads it to compare presets pair by pair)."""
     record = {
         "dataset": dataset, "split": split, "preset": preset, "seed": seed, "budget": budget,
         "steps": steps, "wall_s": round(wall, 1), "machine": machine_info(), "git_commit": commit,
@@ -132,6 +134,9 @@ def _record(dataset: str, split: str, preset: str, seed: int, budget: str, steps
     }
     if metrics.get("extra_poses"):  # only then: the records of runs without further poses stay as they were
         record["extra_poses"] = extra_pose_numbers(metrics)
+    pairs = metrics.get("pairs")
+    if pairs and (run_dir / pairs).is_file():  # absent for val and for runs tested before pairs.jsonl existed
+        record["pairs_file"] = str(pairs)
     return record
 
 
@@ -352,6 +357,9 @@ def write_readme(records: list[dict[str, Any]]) -> None:
         ("Fine-stage learnability", "fine_learnability.md"),
         ("Loss jumps", "loss_jumps.md"),
         ("Extraction sweep", "extraction_sweep.md"),
+        ("DPnP", "dpnp.md"),
+        ("Training-step profile", "step_profile.md"),
+        ("Table 5: the differentiable hinge (interim)", "table5.md"),
     )
     for title, name in sections:
         path = ROOT / "benchmarks" / "results" / name

@@ -1,8 +1,9 @@
 """``train`` and ``evaluate``: build everything from a composed config and run it.
 
-Both write into the run folder (``paths.run_dir``): ``config.yaml``, ``metrics.json`` / ``metrics.md``
-(the test split), and when training ``metrics_val.json`` (the last validation) and
-``checkpoints/last.ckpt``, plus the logger's files.
+Both write into the run folder (``paths.run_dir``): ``config.yaml``, ``metrics.json`` / ``metrics.md`` and
+``pairs.jsonl`` (the test split, by :class:`RegistrationMetricsCallback`), and when training
+``metrics_val.json`` (the last validation; no pairs file) and ``checkpoints/last.ckpt``, plus the logger's
+files.
 """
 
 from __future__ import annotations
@@ -115,6 +116,9 @@ def initialize_from_checkpoint(model: RegistrationModule, path: str | Path) -> l
         CheckpointError: naming the file, when it is no dmm-align checkpoint or a stage's weights do not fit.
     """
     path = Path(path)
+    if model.run_config is None:
+        raise ValueError("initialize_from_checkpoint compares the model's stages with the checkpoint's: build the "
+                         "model with build_model (it stores the run config)")
     checkpoint = read_checkpoint(path)
     if CONFIG_KEY not in checkpoint or "state_dict" not in checkpoint:
         raise CheckpointError(f"{path}: init_weights needs a dmm-align checkpoint (a config and weights)")

@@ -101,7 +101,7 @@ def test_extra_pose_reported_beside_the_protocol_pose(tmp_path: Path) -> None:
         callback.summary_for("test", "hinge")
 
     document = read_metrics_json(tmp_path / "metrics.json")
-    assert document["schema"] == 1 and document["pose_source"] == "ransac"
+    assert document["schema"] == 2 and document["pairs"] == "pairs.jsonl" and document["pose_source"] == "ransac"
     assert document["overall"]["RR"] == pytest.approx(1.0)
     assert list(document)[-1] == "extra_poses" and set(document["extra_poses"]) == {"dpnp"}
     dpnp = document["extra_poses"]["dpnp"]
@@ -118,10 +118,12 @@ def test_without_extra_poses_metrics_json_is_unchanged(tmp_path: Path) -> None:
     callback = RegistrationMetricsCallback(write_dir=str(tmp_path / "callback"))
     module = run_test_epoch(callback, steps)
     assert not any(name.endswith("_dpnp") for name in module.logged) and callback.extra_summaries["test"] == {}
-    # the file the summary alone gives, as before extra poses were reported: byte for byte
+    # the file the summary alone gives (with the pairs file the test epoch writes beside it), as before extra
+    # poses were reported: byte for byte
     metric = RegistrationMetrics()
     metric.update(steps[0])
-    reference = write_metrics_json(tmp_path / "reference.json", metric.compute(), split="test", pose_source="ransac")
+    reference = write_metrics_json(tmp_path / "reference.json", metric.compute(), split="test", pose_source="ransac",
+                                   pairs="pairs.jsonl")
     written = tmp_path / "callback" / "metrics.json"
     assert written.read_bytes() == reference.read_bytes()
     assert "extra_poses" not in read_metrics_json(written)

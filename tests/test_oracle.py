@@ -21,7 +21,7 @@ def test_oracle_registers_every_pair(tmp_path: Path) -> None:
     assert summary["overall"]["IR"] >= 0.95
     assert summary["num_failed"] == 0
     metrics = json.loads((tmp_path / "metrics.json").read_text())
-    assert metrics["schema"] == 1 and metrics["split"] == "test" and metrics["pose_source"] == "ransac"
+    assert metrics["schema"] == 2 and metrics["pairs"] == "pairs.jsonl" and metrics["split"] == "test" and metrics["pose_source"] == "ransac"
     assert metrics["num_pairs"] == 16
     assert metrics["overall"]["PIR"] is None
     assert set(metrics["overall"]) == {"IR", "FMR", "RR", "PIR", "RRE_deg", "RTE_m"}

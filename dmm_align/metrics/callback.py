@@ -9,8 +9,15 @@ from typing import Any
 import lightning as L
 
 from dmm_align.metrics.registration import THRESHOLD_PRESETS, get_thresholds
-from dmm_align.metrics.report import EXTRA_POSE_METRICS, write_metrics_json, write_metrics_markdown
-from dmm_align.metrics.torchmetrics_ import RegistrationMetrics, RegistrationSummary
+from dmm_align.metrics.report import (
+    EXTRA_POSE_METRICS,
+    EXTRA_POSE_PAIR_KEYS,
+    PAIRS_FILE,
+    write_metrics_json,
+    write_metrics_markdown,
+    write_pairs_jsonl,
+)
+from dmm_align.metrics.torchmetrics_ import PairRow, RegistrationMetrics, RegistrationSummary
 from dmm_align.types import StepOutput
 
 __all__ = ["RegistrationMetricsCallback"]
@@ -21,7 +28,15 @@ class RegistrationMetricsCallback(L.Callback):
     ``validation_step`` / ``test_step`` return, and logs ``{stage}/{IR,FMR,RR,PIR,RRE_deg,RTE_m}`` at epoch
     end (PIR, RRE and RTE only when defined). The last summary of each stage is kept in :attr:`summaries`
     (``"val"``, ``"test"``; the sanity-check run goes to ``"sanity_check"``). After the test epoch,
-    ``metrics.json`` and ``metrics.md`` are written into ``write_dir`` (rank 0) when it is set.
+    ``pairs.jsonl``, ``metrics.json`` (schema 2, naming ``pairs.jsonl``) and ``metrics.md`` are written into
+    ``write_dir`` (rank 0) when it is set.
+
+    ``pairs.jsonl`` has one line per test pair (:func:`~dmm_align.metrics.report.write_pairs_jsonl`): its
+    :class:`~dmm_align.metrics.torchmetrics_.PairRow` under the protocol pose, the run's ``seed``
+    (``pl_module.run_config["seed"]``, null without one), the trainer's ``global_step`` and, per further
+    pose, its RMSE / RRE / RTE / registered. Under torch.distributed every rank's rows are gathered (with the
+    metric states, in :meth:`RegistrationMetrics.compute`) and rank 0 writes them all; the rows of the last
+    test epoch are kept in :attr:`test_pairs`. Validation epochs write no pairs.
 
     Every further pose of the step outputs (``StepOutput.extra_poses``, e.g. the hinge's DPnP pose under
     ``"dpnp"``) is evaluated beside the protocol pose by its own :class:`RegistrationMetrics`, created on the
@@ -59,6 +74,7 @@ class RegistrationMetricsCallback(L.Callback):
         self.pose_key = pose_key
         self.summaries: dict[str, RegistrationSummary] = {}
         self.extra_summaries: dict[str, dict[str, RegistrationSummary]] = {}
+        self.test_pairs: list[dict[str, Any]] = []  # the pairs.jsonl rows of the last test epoch
         self._metrics: dict[str, RegistrationMetrics] = {}
         # per stage, one metric per further pose key; kept across epochs (reset at each epoch end like the
         # main one), so "seen this epoch" is a metric with updates
@@ -139,27 +155,36 @@ class RegistrationMetricsCallback(L.Callback):
         if metric is None or metric.update_count == 0:
             return None
         summary = metric.compute()
+        rows = metric.pair_rows()  # gathered by compute on every rank: no further collective here
         metric.reset()
-        extras = self._finish_extras(stage)
+        extras, extra_rows = self._finish_extras(stage)
         slot = "sanity_check" if trainer.sanity_checking else stage
         self.summaries[slot] = summary
         # replaced as a whole: a pose the model no longer returns must not linger from an earlier epoch
         self.extra_summaries[slot] = extras
+        if slot == "test":
+            self.test_pairs = pairs_file_rows(rows, extra_rows, _run_seed(pl_module),
+                                              getattr(trainer, "global_step", None))
         logs = {f"{stage}/{name}": value for name, value in summary["overall"].items() if value is not None}
         logs |= _extra_logs(stage, extras)
         if logs:
             pl_module.log_dict(logs, sync_dist=True)
         return summary
 
-    def _finish_extras(self, stage: str) -> dict[str, RegistrationSummary]:
-        """Summaries of the further poses seen in this epoch of ``stage``, by key; their metrics are reset."""
+    def _finish_extras(
+        self, stage: str
+    ) -> tuple[dict[str, RegistrationSummary], dict[str, list[PairRow]]]:
+        """Summaries and pair rows of the further poses seen in this epoch of ``stage``, by key; their
+        metrics are reset."""
         summaries: dict[str, RegistrationSummary] = {}
+        rows: dict[str, list[PairRow]] = {}
         for key, metric in sorted(self._extra_metrics.get(stage, {}).items()):
             if metric.update_count == 0:
                 continue
             summaries[key] = metric.compute()
+            rows[key] = metric.pair_rows()
             metric.reset()
-        return summaries
+        return summaries, rows
 
     def on_validation_batch_end(
         self,
@@ -193,8 +218,11 @@ class RegistrationMetricsCallback(L.Callback):
         source = summary["pose_source"] or "unknown"
         skips = getattr(getattr(trainer, "datamodule", None), "skips", None)
         extras = self.extra_summaries.get("test") or None  # None: no extra_poses key, the file as before
+        # pairs first: a metrics.json that names pairs.jsonl is never there without it (both atomic)
+        write_pairs_jsonl(self.write_dir / PAIRS_FILE, self.test_pairs)
         write_metrics_json(self.write_dir / "metrics.json", summary, split="test", pose_source=source,
-                           data_skips=skips("test") if skips is not None else None, extra_poses=extras)
+                           data_skips=skips("test") if skips is not None else None, extra_poses=extras,
+                           pairs=PAIRS_FILE)
         write_metrics_markdown(self.write_dir / "metrics.md", summary, split="test", pose_source=source,
                                extra_poses=extras)
 
@@ -207,3 +235,48 @@ def _extra_logs(stage: str, extras: Mapping[str, RegistrationSummary]) -> dict[s
         for name in EXTRA_POSE_METRICS
         if (value := summary["overall"][name]) is not None
     }
+
+
+def _run_seed(pl_module: L.LightningModule) -> int | None:
+    """The run's seed: ``pl_module.run_config["seed"]`` (the resolved config a built or loaded model carries;
+    for a checkpoint, the seed it was trained with), None when the module has none."""
+    config = getattr(pl_module, "run_config", None)
+    seed = config.get("seed") if isinstance(config, Mapping) else None
+    return None if seed is None else int(seed)
+
+
+def pairs_file_rows(
+    rows: list[PairRow],
+    extra_rows: Mapping[str, list[PairRow]],
+    seed: int | None,
+    step: int | None,
+) -> list[dict[str, Any]]:
+    """The ``pairs.jsonl`` rows of a test epoch: each pair's protocol-pose row with the run's ``seed`` and
+    ``step`` and, where there are further poses, ``extra_poses: {key: {RMSE, RRE_deg, RTE_m, registered}}``;
+    sorted by ``(scene, pair_id)`` (stable), so the file does not depend on how processes shared the pairs.
+
+    Args:
+        rows: (N,) the main metric's rows, in update order (rank order under torch.distributed).
+        extra_rows: ``{key: (N,) rows}`` of each further pose's metric, in the same order: every metric was
+            updated with the same step outputs in the same order and gathered the same way, so the i-th rows
+            are the same pair (checked; pair ids need not be unique, so they are matched by position).
+        seed: the run's seed, None when unknown.
+        step: the trainer's global step.
+
+    Raises:
+        ValueError: a further pose's rows do not line up with the main rows.
+    """
+    for key, others in extra_rows.items():
+        if [r["pair_id"] for r in others] != [r["pair_id"] for r in rows]:
+            raise ValueError(f"the pair rows of the further pose {key!r} do not match the protocol pose's")
+    merged = []
+    for index, row in enumerate(rows):
+        line: dict[str, Any] = {"pair_id": row["pair_id"], "scene": row["scene"], "seed": seed, "step": step,
+                                **{k: v for k, v in row.items() if k not in ("pair_id", "scene")}}
+        if extra_rows:
+            line["extra_poses"] = {
+                key: {name: others[index][name] for name in EXTRA_POSE_PAIR_KEYS}
+                for key, others in sorted(extra_rows.items())
+            }
+        merged.append(line)
+    return sorted(merged, key=lambda line: (line["scene"], line["pair_id"]))

@@ -100,6 +100,8 @@ class PairMetrics:
         pir: patch inlier ratio in [0, 1], None for matchers without patches.
         num_correspondences: correspondences the matcher predicted for the pair.
         pose_success: whether the pose solver returned a pose.
+        num_patch_pairs: patch pairs the matcher predicted for the pair; None for matchers without patches
+            (last and defaulted, so pairs built before it was recorded still construct).
     """
 
     scene: str
@@ -113,6 +115,7 @@ class PairMetrics:
     pir: float | None
     num_correspondences: int
     pose_success: bool
+    num_patch_pairs: int | None = None
 
 
 def correspondence_residuals(
@@ -225,6 +228,7 @@ def evaluate_pair(
     max_depth: float = 6.0,
     scene: str = "",
     pair_id: str = "",
+    num_patch_pairs: int | None = None,
 ) -> PairMetrics:
     """All metrics of one pair.
 
@@ -241,7 +245,11 @@ def evaluate_pair(
         max_depth: see :func:`correspondence_residuals`.
         scene: scene name.
         pair_id: pair id.
+        num_patch_pairs: the pair's predicted patch pairs; None: the length of ``patch_is_inlier`` when
+            given, else unknown (no patches).
     """
+    if num_patch_pairs is None and patch_is_inlier is not None:
+        num_patch_pairs = int(patch_is_inlier.numel())
     with torch.no_grad():
         correspondences = correspondences.detach()
         residual, valid = correspondence_residuals(
@@ -268,6 +276,7 @@ def evaluate_pair(
         pir=pir,
         num_correspondences=len(correspondences),
         pose_success=success,
+        num_patch_pairs=num_patch_pairs,
     )
 
 
@@ -292,9 +301,13 @@ def evaluate_step(
     correspondences = step.correspondences
     results = []
     for b in range(batch.batch_size):
-        is_inlier = None
-        if patch_pairs is not None and patch_pairs.is_inlier is not None:
-            is_inlier = patch_pairs.is_inlier[patch_pairs.batch_index == b]  # (P_b,)
+        is_inlier, num_patch_pairs = None, None
+        if patch_pairs is not None:
+            of_sample = patch_pairs.batch_index == b  # (P,)
+            # counted even without is_inlier: a matcher with patches but no patch GT still has a count
+            num_patch_pairs = int(of_sample.sum())
+            if patch_pairs.is_inlier is not None:
+                is_inlier = patch_pairs.is_inlier[of_sample]  # (P_b,)
         estimate = pose.transform[b] if bool(pose.success[b]) else None
         results.append(
             evaluate_pair(
@@ -310,6 +323,7 @@ def evaluate_step(
                 max_depth=max_depth,
                 scene=batch.scene[b],
                 pair_id=batch.pair_id[b],
+                num_patch_pairs=num_patch_pairs,
             )
         )
     return results

@@ -1,13 +1,15 @@
-"""Writes registration summaries: ``metrics.json`` (schema 1), a Markdown table and a rich table.
+"""Writes registration summaries: ``metrics.json`` (schema 2, or 1 without a pairs file), ``pairs.jsonl``,
+a Markdown table and a rich table.
 
 ``metrics.json``::
 
-    {"schema": 1, "split": "test", "pose_source": "ransac", "correspondences": "round 0, after the hinge",
+    {"schema": 2, "split": "test", "pose_source": "ransac", "correspondences": "round 0, after the hinge",
      "thresholds": {"preset", "inlier_m", "fmr_ratio", "rmse_m", "max_depth_m", "mask_invalid_depth"},
      "overall": {"IR", "FMR", "RR", "PIR", "RRE_deg", "RTE_m"},
      "per_scene": {scene: {"IR", "FMR", "RR", "PIR", "RRE_deg", "RTE_m", "num_pairs"}},
      "num_pairs": N, "num_failed": F,
      "data": {"skipped_frames", "dropped_fragments", "skipped", "dropped"},
+     "pairs": "pairs.jsonl",
      "extra_poses": {key: {"pose_source": "dpnp",
                            "overall": {"RR", "RRE_deg", "RTE_m"},
                            "per_scene": {scene: {"RR", "RRE_deg", "RTE_m"}}}}}
@@ -15,11 +17,27 @@
 ``data`` says what ``prepare`` skipped in the evaluated split's index (``on_bad_frame=skip``): the bad
 frames and the fragments they dropped, so a number computed on fewer pairs says so.
 
-``extra_poses`` (optional, additive to schema 1) holds the further poses the model produced beside the
+``extra_poses`` (optional, additive to schemas 1 and 2) holds the further poses the model produced beside the
 protocol pose (``StepOutput.extra_poses``, e.g. the hinge's differentiable PnP under ``"dpnp"``), each
 evaluated on the same pairs and correspondences. Only the pose-dependent metrics are kept (IR, FMR and PIR
 are those of ``overall``); ``per_scene`` has the same scenes as the top level. The key is absent when the
 model produced no further pose, so such a file is the same as one written before the key existed.
+
+``pairs`` (schema 2) names the per-pair file beside it, relative to the folder of ``metrics.json``. A
+document written without one (``metrics_val.json``: only the test epoch writes pairs) has no ``pairs`` key
+and is schema 1, byte for byte the file written before pairs existed; :func:`read_metrics_json` reads both.
+
+``pairs.jsonl`` (:func:`write_pairs_jsonl`): one JSON object per line and evaluated pair, sorted by
+``(scene, pair_id)`` (the same file whatever the number of processes)::
+
+    {"pair_id", "scene", "seed", "step", "IR", "PIR", "correspondences", "patch_pairs", "RMSE", "RRE_deg",
+     "RTE_m", "registered", "pose_source",
+     "extra_poses": {key: {"RMSE", "RRE_deg", "RTE_m", "registered"}}}
+
+``seed`` is the run's seed (null when unknown), ``step`` the trainer's global step of the evaluated weights;
+``PIR`` and ``patch_pairs`` are null for matchers without patches; ``extra_poses`` is absent when the model
+produced no further pose. The overall numbers of ``metrics.json`` follow from these lines: e.g. RR is the
+mean over scenes of each scene's mean of ``registered``.
 
 Fractions are in [0, 1]; undefined values (PIR without patches, RRE/RTE without a registered pair) are null.
 """
@@ -30,7 +48,7 @@ import json
 import math
 import os
 import tempfile
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -39,23 +57,43 @@ from dmm_align.metrics.torchmetrics_ import METRIC_NAMES
 __all__ = [
     "EXTRA_POSE_METRICS",
     "METRICS_SCHEMA",
+    "METRICS_SCHEMAS",
+    "PAIRS_FILE",
+    "PAIR_KEYS",
+    "EXTRA_POSE_PAIR_KEYS",
     "extra_poses_to_dict",
     "summary_to_dict",
     "write_metrics_json",
     "read_metrics_json",
     "write_metrics_markdown",
+    "write_pairs_jsonl",
+    "read_pairs_jsonl",
+    "iter_pairs_jsonl",
     "markdown_table",
     "extra_poses_table",
     "rich_table",
 ]
 
-METRICS_SCHEMA = 1
+METRICS_SCHEMA = 2
+"""The schema of a ``metrics.json`` with a pairs file (``pairs``); one without is schema 1."""
+METRICS_SCHEMAS: tuple[int, ...] = (1, 2)
+"""The schemas :func:`read_metrics_json` reads: 2 is 1 plus the required ``pairs`` key."""
+PAIRS_FILE = "pairs.jsonl"
+"""The per-pair file the test epoch writes beside ``metrics.json``."""
+PAIR_KEYS: tuple[str, ...] = (
+    "pair_id", "scene", "seed", "step", "IR", "PIR", "correspondences", "patch_pairs", "RMSE", "RRE_deg",
+    "RTE_m", "registered", "pose_source",
+)
+"""The keys of every ``pairs.jsonl`` line (``extra_poses`` follows where the model produced further poses)."""
+EXTRA_POSE_PAIR_KEYS: tuple[str, ...] = ("RMSE", "RRE_deg", "RTE_m", "registered")
+"""What a ``pairs.jsonl`` line keeps of each further pose: the pose-dependent values."""
 _TOP_KEYS = (
     "schema", "split", "pose_source", "correspondences", "thresholds", "overall", "per_scene", "num_pairs",
-    "num_failed", "data", "extra_poses",
+    "num_failed", "data", "pairs", "extra_poses",
 )
-# absent from files written before they were recorded; extra_poses also from runs without further poses
-_OPTIONAL_KEYS = {"correspondences", "data", "extra_poses"}
+# absent from files written before they were recorded; extra_poses also from runs without further poses;
+# pairs from schema 1 (and so from every metrics_val.json)
+_OPTIONAL_KEYS = {"correspondences", "data", "pairs", "extra_poses"}
 _PERCENT = ("IR", "FMR", "RR", "PIR")
 EXTRA_POSE_METRICS: tuple[str, ...] = ("RR", "RRE_deg", "RTE_m")
 """The metrics ``extra_poses`` reports per pose: those that depend on the pose (IR, FMR, PIR do not)."""
@@ -104,19 +142,23 @@ def summary_to_dict(
     pose_source: str | None = None,
     data_skips: Mapping[str, list[str]] | None = None,
     extra_poses: Mapping[str, Mapping[str, Any]] | None = None,
+    pairs: str | None = None,
 ) -> dict[str, Any]:
     """The ``metrics.json`` document of a summary (a :class:`RegistrationSummary` or such a document);
     ``data_skips`` (``{"skipped", "dropped"}`` messages, :meth:`PairDataModule.skips`) fills ``data``;
     ``extra_poses`` (``{key: summary}`` of the further poses, :func:`extra_poses_to_dict`) fills
-    ``extra_poses``, which is left out when there is none (the document's own when None)."""
+    ``extra_poses``, which is left out when there is none (the document's own when None); ``pairs`` (the
+    per-pair file, relative to the document's folder; the document's own when None) makes it schema 2."""
     source = dict(summary)
     overall = {key: source["overall"].get(key) for key in METRIC_NAMES}
     per_scene = {
         scene: {**{key: values.get(key) for key in METRIC_NAMES}, "num_pairs": int(values["num_pairs"])}
         for scene, values in source["per_scene"].items()
     }
+    pairs = pairs if pairs is not None else source.get("pairs")
     document = {
-        "schema": METRICS_SCHEMA,
+        # schema 1 without a pairs file: such a document is the same as one written before pairs existed
+        "schema": METRICS_SCHEMA if pairs else 1,
         "split": split if split is not None else source.get("split"),
         "pose_source": pose_source if pose_source is not None else source.get("pose_source"),
         "correspondences": source.get("correspondences"),
@@ -127,6 +169,8 @@ def summary_to_dict(
         "num_failed": int(source["num_failed"]),
         "data": _data_document(data_skips if data_skips is not None else source.get("data")),
     }
+    if pairs:
+        document["pairs"] = str(pairs)
     extras = extra_poses if extra_poses is not None else source.get("extra_poses")
     if extras:  # absent rather than empty: a run without further poses writes the same file as before
         document["extra_poses"] = extra_poses_to_dict(extras)
@@ -163,6 +207,7 @@ def write_metrics_json(
     pose_source: str | None = None,
     data_skips: Mapping[str, list[str]] | None = None,
     extra_poses: Mapping[str, Mapping[str, Any]] | None = None,
+    pairs: str | None = None,
 ) -> Path:
     """Writes ``metrics.json`` atomically (temporary file + ``os.replace``) and returns its path.
 
@@ -173,22 +218,106 @@ def write_metrics_json(
         pose_source: solver of the evaluated poses; the summary's own when None.
         data_skips: what prepare skipped in the evaluated split's index (``data`` in the file).
         extra_poses: ``{key: summary}`` of the further poses (``extra_poses`` in the file; none: no key).
+        pairs: the per-pair file written beside it (:func:`write_pairs_jsonl`), relative to ``path``'s
+            folder; the file is then schema 2 (none: schema 1, no ``pairs`` key).
     """
     path = Path(path)
-    document = summary_to_dict(summary, split, pose_source, data_skips, extra_poses)
+    document = summary_to_dict(summary, split, pose_source, data_skips, extra_poses, pairs)
     _atomic_write(path, json.dumps(document, indent=2, allow_nan=False) + "\n")
     return path
 
 
 def read_metrics_json(path: str | os.PathLike[str]) -> dict[str, Any]:
-    """Reads a ``metrics.json`` and checks its schema (raises ValueError on a mismatch); ``extra_poses`` is
-    optional, and checked where present."""
+    """Reads a ``metrics.json`` of schema 1 or 2 and checks it (raises ValueError on a mismatch): schema 2
+    needs ``pairs`` (a file name), schema 1 has none; ``extra_poses`` is optional, and checked where present."""
     document = json.loads(Path(path).read_text(encoding="utf-8"))
     required = set(_TOP_KEYS) - _OPTIONAL_KEYS
-    if document.get("schema") != METRICS_SCHEMA or not required <= set(document) <= set(_TOP_KEYS):
-        raise ValueError(f"{path}: not a schema-{METRICS_SCHEMA} metrics.json (keys {list(document)})")
+    schema = document.get("schema")
+    if schema not in METRICS_SCHEMAS or not required <= set(document) <= set(_TOP_KEYS):
+        schemas = " or ".join(f"schema-{s}" for s in METRICS_SCHEMAS)
+        raise ValueError(f"{path}: not a {schemas} metrics.json (schema {schema!r}, keys {list(document)})")
+    pairs = document.get("pairs")
+    if schema == 2 and not (isinstance(pairs, str) and pairs):
+        raise ValueError(f"{path}: a schema-2 metrics.json names its pairs file under 'pairs' (got {pairs!r})")
+    if schema == 1 and "pairs" in document:
+        raise ValueError(f"{path}: a schema-1 metrics.json has no 'pairs' key (schema 2 has)")
     _check_extra_poses(path, document.get("extra_poses"))
     return document
+
+
+def _pair_line(row: Mapping[str, Any]) -> str:
+    """One ``pairs.jsonl`` line: the row's :data:`PAIR_KEYS` in order, then ``extra_poses`` when present;
+    non-finite floats as null (JSON has no inf / NaN)."""
+    line = {key: row.get(key) for key in PAIR_KEYS}
+    extras = row.get("extra_poses")
+    if extras:
+        line["extra_poses"] = {
+            str(key): {name: extras[key].get(name) for name in EXTRA_POSE_PAIR_KEYS} for key in sorted(extras)
+        }
+    return json.dumps(_clean(line), allow_nan=False, separators=(", ", ": "))
+
+
+def write_pairs_jsonl(path: str | os.PathLike[str], rows: list[Mapping[str, Any]]) -> Path:
+    """Writes ``pairs.jsonl`` atomically (temporary file + ``os.replace``) and returns its path.
+
+    Args:
+        path: the file to write.
+        rows: one mapping per evaluated pair with :data:`PAIR_KEYS` (a missing key is written as null) and
+            optionally ``extra_poses: {key: {RMSE, RRE_deg, RTE_m, registered}}``; written in the given order.
+    """
+    path = Path(path)
+    _atomic_write(path, "".join(_pair_line(row) + "\n" for row in rows))
+    return path
+
+
+def read_pairs_jsonl(path: str | os.PathLike[str]) -> list[dict[str, Any]]:
+    """Reads a ``pairs.jsonl``: one dict per line, in file order (blank lines are skipped).
+
+    Raises:
+        FileNotFoundError: the file does not exist.
+        ValueError: a line that is not a JSON object with every key of :data:`PAIR_KEYS`, or whose
+            ``extra_poses`` is not ``{key: {RMSE, RRE_deg, RTE_m, registered}}``; the message names the file
+            and the line number (1-based).
+    """
+    return [row for _, row in iter_pairs_jsonl(path)]
+
+
+def iter_pairs_jsonl(path: str | os.PathLike[str]) -> Iterator[tuple[int, dict[str, Any]]]:
+    """``(line number, row)`` of each line of a ``pairs.jsonl`` (1-based, blank lines skipped), checked as
+    :func:`read_pairs_jsonl` does; the line numbers let a reader name the line of a value it rejects."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such pairs file")
+    with path.open(encoding="utf-8") as handle:
+        for number, text in enumerate(handle, start=1):
+            if text.strip():
+                yield number, _parse_pair_line(path, number, text)
+
+
+def _parse_pair_line(path: Path, number: int, text: str) -> dict[str, Any]:
+    """One checked ``pairs.jsonl`` line (see :func:`read_pairs_jsonl`)."""
+    where = f"{path}:{number}"
+    try:
+        row = json.loads(text)
+    except json.JSONDecodeError as error:
+        raise ValueError(f"{where}: not JSON ({error.msg})") from None
+    if not isinstance(row, dict):
+        raise ValueError(f"{where}: a pairs.jsonl line is a JSON object, got {type(row).__name__}")
+    missing = [key for key in PAIR_KEYS if key not in row]
+    if missing:
+        raise ValueError(f"{where}: missing {', '.join(missing)}")
+    if not isinstance(row["pair_id"], str) or not row["pair_id"]:
+        raise ValueError(f"{where}: pair_id must be a non-empty string, got {row['pair_id']!r}")
+    if not isinstance(row["registered"], bool):
+        raise ValueError(f"{where}: registered must be true or false, got {row['registered']!r}")
+    extras = row.get("extra_poses", {})
+    entries_ok = isinstance(extras, dict) and all(
+        isinstance(entry, dict) and set(EXTRA_POSE_PAIR_KEYS) <= set(entry) for entry in extras.values()
+    )
+    if not entries_ok:
+        keys = ", ".join(EXTRA_POSE_PAIR_KEYS)
+        raise ValueError(f"{where}: extra_poses must map each pose key to {{{keys}}}")
+    return row
 
 
 def _check_extra_poses(path: str | os.PathLike[str], extras: Any) -> None:

@@ -4,6 +4,10 @@ Aggregation (as the 2D3D-MATR / Diff2I2P tables): every metric is averaged over 
 ``overall`` is the unweighted mean of the scene means. RRE / RTE are means over the *registered* pairs
 (RR hit) of a scene, None for a scene without one; their overall value is the mean over the scenes that
 have one. PIR is the mean over the pairs that have patches, None when no pair had any.
+
+Beside the summary, every pair's own values are kept as a :class:`PairRow`
+(:meth:`RegistrationMetrics.pair_rows`), the rows behind ``pairs.jsonl``: a comparison of two runs can then
+resample pairs instead of comparing two overall numbers.
 """
 
 from __future__ import annotations
@@ -28,7 +32,7 @@ from dmm_align.metrics.registration import (
 )
 from dmm_align.types import StepOutput
 
-__all__ = ["METRIC_NAMES", "RegistrationSummary", "RegistrationMetrics", "scene_id"]
+__all__ = ["METRIC_NAMES", "PairRow", "RegistrationSummary", "RegistrationMetrics", "pair_row", "scene_id"]
 
 METRIC_NAMES: tuple[str, ...] = ("IR", "FMR", "RR", "PIR", "RRE_deg", "RTE_m")
 """Keys of ``overall`` and of each ``per_scene`` entry (which adds ``num_pairs``)."""
@@ -67,6 +71,52 @@ class RegistrationSummary(TypedDict):
     correspondences: str | None
 
 
+class PairRow(TypedDict):
+    """One evaluated pair under one pose (a line of ``pairs.jsonl`` before the run's ``seed`` / ``step`` and
+    the further poses are added; fractions in [0, 1], metres, degrees).
+
+    Keys:
+        pair_id, scene: the pair and its scene.
+        IR: inlier ratio of the pair's correspondences.
+        PIR: patch inlier ratio, None for matchers without patches.
+        correspondences: correspondences the matcher predicted.
+        patch_pairs: patch pairs the matcher predicted, None without patches.
+        RMSE: registration RMSE (m) under the pose (the identity where the solver failed; inf: empty cloud).
+        RRE_deg, RTE_m: rotation / translation error of the pose.
+        registered: the pose succeeded and RMSE < the protocol's ``rmse_m`` (the pair's RR hit).
+        pose_source: the solver of the pose ("ransac", "dpnp", ...), None when unknown.
+    """
+
+    pair_id: str
+    scene: str
+    IR: float
+    PIR: float | None
+    correspondences: int
+    patch_pairs: int | None
+    RMSE: float
+    RRE_deg: float
+    RTE_m: float
+    registered: bool
+    pose_source: str | None
+
+
+def pair_row(pair: PairMetrics, pose_source: str | None = None) -> PairRow:
+    """The :class:`PairRow` of an evaluated pair."""
+    return PairRow(
+        pair_id=pair.pair_id,
+        scene=pair.scene,
+        IR=pair.ir,
+        PIR=pair.pir,
+        correspondences=int(pair.num_correspondences),
+        patch_pairs=pair.num_patch_pairs,
+        RMSE=pair.rmse,
+        RRE_deg=pair.rre_deg,
+        RTE_m=pair.rte_m,
+        registered=bool(pair.rr_hit),
+        pose_source=pose_source,
+    )
+
+
 def _mean(values: Tensor) -> float | None:
     """Mean of the finite entries; None when there is none."""
     values = values[torch.isfinite(values)]
@@ -83,7 +133,11 @@ class RegistrationMetrics(torchmetrics.Metric):
 
     Per-pair values are list states concatenated across processes (``dist_reduce_fx="cat"``), with the
     scene as a CRC-32 id; ``scene_names`` maps ids back to names and is merged across processes in
-    :meth:`compute` (an id no process can name is shown as ``scene_<id>``).
+    :meth:`compute` (an id no process can name is shown as ``scene_<id>``). Each pair's :class:`PairRow`
+    (with its pair id, which a tensor state cannot hold) is kept per process and gathered in
+    :meth:`compute` the same way as ``scene_names``, in rank order (rank 0's rows first, each in update
+    order); evaluation shares the pairs between processes without padding
+    (:class:`~dmm_align.data.samplers.ShardSampler`), so the gathered rows hold every pair once.
 
     Args:
         thresholds: preset name (``"matr"``, ``"diff2i2p"``), a mapping or a :class:`Thresholds`.
@@ -117,6 +171,10 @@ class RegistrationMetrics(torchmetrics.Metric):
         self.scene_names: dict[int, str] = {}
         self.pose_sources: set[str] = set()
         self.correspondence_sources: set[str] = set()
+        # this process's rows, and after compute() every process's (gathered); plain lists, not states:
+        # torchmetrics syncs tensors only
+        self._rows: list[PairRow] = []
+        self._gathered_rows: list[PairRow] | None = None
         self.add_state("scene_ids", default=[], dist_reduce_fx="cat")
         for name in _VALUE_STATES:
             self.add_state(name, default=[], dist_reduce_fx="cat")
@@ -125,6 +183,8 @@ class RegistrationMetrics(torchmetrics.Metric):
         super().reset()
         self.pose_sources = set()
         self.correspondence_sources = set()
+        self._rows = []
+        self._gathered_rows = None
 
     def update(self, step: StepOutput) -> None:  # type: ignore[override]
         """Evaluates every pair of ``step`` (see :func:`dmm_align.metrics.registration.evaluate_step`)."""
@@ -134,12 +194,15 @@ class RegistrationMetrics(torchmetrics.Metric):
             raise ValueError("registration metrics need an evaluated pose (a training step solves none)")
         self.pose_sources.add(step.pose.source)
         self.correspondence_sources.add(f"round {step.rounds[-1].index}, after the hinge")
-        self.update_pairs(evaluate_step(step, self.thresholds, self.mask_invalid_depth, self.max_depth))
+        pairs = evaluate_step(step, self.thresholds, self.mask_invalid_depth, self.max_depth)
+        self.update_pairs(pairs, pose_source=step.pose.source)
 
-    def update_pairs(self, pairs: list[PairMetrics]) -> None:
-        """Adds already evaluated pairs."""
+    def update_pairs(self, pairs: list[PairMetrics], pose_source: str | None = None) -> None:
+        """Adds already evaluated pairs; ``pose_source`` (the solver of their poses) goes into their rows."""
         if not pairs:
             return
+        self._rows.extend(pair_row(pair, pose_source) for pair in pairs)
+        self._gathered_rows = None
         ids = [scene_id(p.scene) for p in pairs]
         for index, pair in zip(ids, pairs):
             self.scene_names[index] = pair.scene
@@ -171,6 +234,26 @@ class RegistrationMetrics(torchmetrics.Metric):
         for names in gathered:
             self.scene_names.update(names or {})
 
+    def _gather_rows(self) -> list[PairRow]:
+        """Every process's rows, in rank order (this process's alone outside a multi-process group)."""
+        dist = torch.distributed
+        if not (self.sync_on_compute and dist.is_available() and dist.is_initialized()):
+            return list(self._rows)
+        group = self.process_group
+        if dist.get_world_size(group) < 2:
+            return list(self._rows)
+        gathered: list[list[PairRow] | None] = [None] * dist.get_world_size(group)
+        dist.all_gather_object(gathered, list(self._rows), group=group)
+        return [row for rows in gathered for row in rows or []]
+
+    def pair_rows(self) -> list[PairRow]:
+        """Each evaluated pair's :class:`PairRow` since the last reset, of every process, in rank order and
+        each rank's rows in update order. :meth:`compute` gathers them; when it has not run since the last
+        update this gathers them itself (a collective under torch.distributed: call it on every rank)."""
+        if self._gathered_rows is None:
+            self._gathered_rows = self._gather_rows()
+        return list(self._gathered_rows)
+
     def _threshold_dict(self) -> dict[str, Any]:
         return {
             "preset": preset_name(self.thresholds),
@@ -180,8 +263,10 @@ class RegistrationMetrics(torchmetrics.Metric):
         }
 
     def compute(self) -> RegistrationSummary:
-        """Per-scene means and their unweighted mean (see the module docstring)."""
+        """Per-scene means and their unweighted mean (see the module docstring); also gathers the pair rows
+        (:meth:`pair_rows`)."""
         self._merge_scene_names()
+        self._gathered_rows = self._gather_rows()
         source = ", ".join(sorted(self.pose_sources)) if self.pose_sources else None
         correspondences = "; ".join(sorted(self.correspondence_sources)) if self.correspondence_sources else None
         if isinstance(self.scene_ids, list) and not self.scene_ids:
