@@ -3,6 +3,7 @@
 import dmm_align.data.datasets  # noqa: F401
 import dmm_align.data.rgbdv2  # noqa: F401
 import dmm_align.data.sevenscenes_official  # noqa: F401
+import dmm_align.models.diffusion  # noqa: F401
 import dmm_align.models.hinge  # noqa: F401
 import dmm_align.models.identity  # noqa: F401
 import dmm_align.models.image.resnet_fpn  # noqa: F401

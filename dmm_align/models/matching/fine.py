@@ -63,6 +63,8 @@ class LocalAssignment:
         log_dustbin: (P, m) each row's log dustbin (unmatched) mass.
         losses: the fine stage's named, unweighted loss terms (training).
         diagnostics: named scalars to log (the fine top-1 against its chance).
+        refinement_state: what a refinement carries from one loop round to the next (e.g. the matrix
+            diffusion's E_t), None before the first refinement round.
     """
 
     patch_pairs: PatchPairs
@@ -84,6 +86,7 @@ class LocalAssignment:
     log_dustbin: Tensor
     losses: dict[str, Tensor] = dataclasses.field(default_factory=dict)
     diagnostics: dict[str, Tensor] = dataclasses.field(default_factory=dict)
+    refinement_state: object | None = None
 
     @property
     def num_candidates(self) -> int:
