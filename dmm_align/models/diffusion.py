@@ -403,7 +403,8 @@ class GeometryDiffusion(Refinement):
         parameterization: :class:`X0Prediction` or :class:`EpsPrediction`.
         cues: the geometric conditioning.
         denoiser_dim, denoiser_layers, denoiser_heads: :class:`RowDenoiser`'s size.
-        num_steps: DDIM steps at inference; ``loop.iterations`` rounds take one each (0: as many as rounds).
+        num_steps: DDIM steps at inference, one per loop round (the config sets it to ``loop.iterations``);
+            rounds beyond it leave the slice as the last step left it.
         start_step: the timestep inference starts from (SDEdit: the initial E noised to it).
         from_noise: start from pure noise at T instead (Diff-Reg's choice; ``start_step`` is then unused).
         temperature: the softmax temperature that turns an x_0 in [-1, 1] into a row distribution.
@@ -481,7 +482,7 @@ class GeometryDiffusion(Refinement):
 
     def _inference_round(self, assignment: LocalAssignment, initial: Tensor, cues: Tensor, batch: PairBatch,
                          previous: DiffusionState | None) -> RefinementOutput:
-        rounds = self.num_steps or 1
+        rounds = max(self.num_steps, 1)
         step = 0 if previous is None else previous.step
         if step >= rounds:  # more loop rounds than steps: the slice stays as the last step left it
             return RefinementOutput(assignment)
@@ -501,7 +502,9 @@ class GeometryDiffusion(Refinement):
 
     def _start(self, initial: Tensor, real: Tensor, assignment: LocalAssignment, batch: PairBatch, t: int) -> Tensor:
         """E at the first timestep: the initial E noised to it, or pure noise; the noise is drawn per pair id."""
-        seeds = pair_seeds(batch, assignment.pair_batch)
+        # per patch pair: its image's id mixed with the patch pair itself, so patch pairs get different noise
+        pairs = assignment.patch_pairs
+        seeds = pair_seeds(batch, assignment.pair_batch) + 1000003 * pairs.img_patch_index + 7919 * pairs.pcd_node_index
         noise = torch.stack([
             torch.randn(initial.shape[1:], generator=torch.Generator().manual_seed(int(s) + self.seed), dtype=initial.dtype)
             for s in seeds.tolist()
@@ -531,6 +534,9 @@ class GeometryDiffusion(Refinement):
         log_cand = torch.where(real, log_rows[..., :-1], torch.full_like(log_rows[..., :-1], float("-inf")))
         order = torch.argsort(log_cand.detach(), dim=-1, descending=True, stable=True)
         log_cand = log_cand.gather(-1, order)
+        if state is not None:  # the carried rows follow the slice's new order (the dustbin stays last)
+            full = torch.cat([order, torch.full_like(order[..., :1], order.shape[-1])], dim=-1)
+            state = DiffusionState(state.noisy.gather(-1, full), state.initial.gather(-1, full), state.step)
         return dataclasses.replace(
             assignment,
             topk_index=assignment.topk_index.gather(-1, order),

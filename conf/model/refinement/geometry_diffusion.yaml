@@ -8,10 +8,10 @@ schedule:
 # x0 in training: GroundTruthTarget (the GT local assignment) or InitialTarget (the feature-based E)
 target:
   _target_: dmm_align.models.diffusion.GroundTruthTarget
-# X0Prediction (NLL / focal against the target, as Diff-Reg) or EpsPrediction (noise MSE)
+# X0Prediction (NLL against the target, as Diff-Reg; focal with +model.refinement.parameterization.focal_gamma=G)
+# or EpsPrediction (noise MSE)
 parameterization:
   _target_: dmm_align.models.diffusion.X0Prediction
-  focal_gamma: 0.0
 cues:
   _target_: dmm_align.models.diffusion.GeometricCues
   reprojection: true
@@ -27,9 +27,9 @@ cues:
 denoiser_dim: 32
 denoiser_layers: 2
 denoiser_heads: 2
-# DDIM steps at inference (0: one per loop round); inference starts from the initial E noised to start_step
+# DDIM steps at inference, one per loop round; inference starts from the initial E noised to start_step
 # (SDEdit), or from pure noise at T with from_noise
-num_steps: 0
+num_steps: ${model.loop.iterations}
 start_step: 300
 from_noise: false
 temperature: 0.5
