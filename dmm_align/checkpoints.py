@@ -182,3 +182,29 @@ def _featureless(matching: dict[str, Any], extraction_target: str) -> dict[str, 
         "fine": {"_target_": f"{_PKG}.matching.fine.NoFine"},
         "extraction": {**{k: v for k, v in matching.items() if k != "_target_"}, "_target_": extraction_target},
     }
+
+
+TRAINING_ONLY_STAGES = ("teacher",)
+"""Stages that run only in training: an inference checkpoint leaves their weights out."""
+
+NO_TEACHER = {"_target_": "dmm_align.models.identity.NoTeacher"}
+
+
+def inference_checkpoint(checkpoint: dict[str, Any], path: str | Path = "<checkpoint>") -> dict[str, Any]:
+    """A trained checkpoint without its training-only branches: the teacher's weights dropped and its config
+    replaced by no teacher, the optimizer and trainer state left out. The evaluated outputs are unchanged (the
+    teacher never runs in evaluation), and ``dmm-align eval ckpt_path=`` loads it like any checkpoint.
+
+    Raises:
+        CheckpointError: naming ``path`` when it holds no dmm-align config and weights.
+    """
+    if CONFIG_KEY not in checkpoint or "state_dict" not in checkpoint:
+        raise CheckpointError(f"{path}: not a dmm-align checkpoint (it needs {CONFIG_KEY!r} and 'state_dict')")
+    version = checkpoint_version(checkpoint)
+    config = migrate_config(checkpoint[CONFIG_KEY], version)
+    config = {**config, "model": {**config["model"], "teacher": dict(NO_TEACHER)}}
+    state_dict = {
+        key: value for key, value in migrate_state_dict(checkpoint["state_dict"], version).items()
+        if key.split(".", 1)[0] not in TRAINING_ONLY_STAGES
+    }
+    return {"state_dict": state_dict, CONFIG_KEY: config, CONFIG_VERSION_KEY: CONFIG_VERSION}

@@ -15,3 +15,4 @@ import dmm_align.models.matching.formulations  # noqa: F401
 import dmm_align.models.oracle  # noqa: F401
 import dmm_align.models.point.kpconv_fpn  # noqa: F401
 import dmm_align.models.pose_solvers  # noqa: F401
+import dmm_align.models.teacher  # noqa: F401

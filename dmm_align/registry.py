@@ -70,6 +70,7 @@ AXES: dict[str, Registry] = {
         "hinge",
         "geometry",
         "teacher",
+        "coupling",
         "pose_solver",
         "dataset",
     )

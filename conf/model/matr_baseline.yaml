@@ -11,6 +11,7 @@ defaults:
   - hinge: none
   - geometry: zbuffer
   - teacher: none
+  - coupling: full
   - pose_solver: ransac_p3p
   - _self_
 

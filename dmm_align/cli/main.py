@@ -22,6 +22,7 @@ Commands:
   prepare     build a pair index from raw frames (e.g. `dmm-align prepare 7scenes --root RAW --out DIR`)
   register    the camera pose of your own image in your own cloud (e.g. `dmm-align register --image IMG
               --cloud CLOUD.ply --intrinsics K.txt --ckpt MODEL.ckpt`)
+  export      an inference checkpoint without the training-only teacher (`dmm-align export CKPT --out OUT`)
 
 `dmm-align train --help` and `dmm-align eval --help` list the config groups and their options.
 Each run writes into its Hydra run folder (move it with hydra.run.dir=...): config.yaml, metrics.json,
@@ -57,6 +58,9 @@ def build_parser() -> argparse.ArgumentParser:
     from dmm_align.cli import register
 
     register.add_parser(sub)
+    from dmm_align.cli import export
+
+    export.add_parser(sub)
     return parser
 
 

@@ -176,6 +176,7 @@ class TeacherInput:
         pose: the final round's pose (None when the hinge solved none).
         state: the geometric state of that pose (None without a pose).
         gt_state: the geometric state of the GT pose.
+        step: the optimizer steps taken so far (for the distillation's warm-up).
     """
 
     batch: PairBatch
@@ -184,6 +185,7 @@ class TeacherInput:
     pose: PoseEstimate | None
     state: GeometricState | None
     gt_state: GeometricState | None
+    step: int = 0
 
 
 @dataclass(frozen=True)

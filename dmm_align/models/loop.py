@@ -18,7 +18,7 @@ from dmm_align.models.matching.fine import LocalAssignment
 from dmm_align.registry import AXES
 from dmm_align.types import Correspondences, GeometricState, PairBatch, PoseEstimate
 
-__all__ = ["LoopSettings", "LoopRound", "ZBufferGeometry"]
+__all__ = ["LoopSettings", "LoopRound", "ZBufferGeometry", "Coupling", "FullCoupling", "Uncoupled"]
 
 
 @dataclass(frozen=True)
@@ -95,3 +95,49 @@ class ZBufferGeometry(Geometry):
                 state, visible=state.visible & real, confidence=state.confidence * assignment.row_mask,
             )
         return dataclasses.replace(state, success=pose.success)
+
+
+class Coupling(torch.nn.Module):
+    """How the loop's stages share the geometric state (Table 3's coupling axis): which round's state the
+    refinement reads, and which pose the teacher reads."""
+
+    def refinement_state(self, rounds: list[LoopRound]) -> GeometricState | None:
+        """The state the next refinement round reads, given the rounds so far."""
+        raise NotImplementedError
+
+    def teacher_view(self, pose: PoseEstimate | None, state: GeometricState | None) -> tuple[PoseEstimate | None, GeometricState | None]:
+        """The pose and state the teacher reads."""
+        raise NotImplementedError
+
+
+@AXES["coupling"].register("full")
+class FullCoupling(Coupling):
+    """Everything coupled through the shared state: each refinement round reads the previous round's state,
+    and the teacher reads the final pose as it is, so its signal reaches the pose (and through a
+    differentiable hinge the matcher)."""
+
+    def refinement_state(self, rounds: list[LoopRound]) -> GeometricState | None:
+        return rounds[-1].state
+
+    def teacher_view(self, pose: PoseEstimate | None, state: GeometricState | None) -> tuple[PoseEstimate | None, GeometricState | None]:
+        return pose, state
+
+
+@AXES["coupling"].register("uncoupled")
+class Uncoupled(Coupling):
+    """Table 3's "coexistence without coupling": every refinement round reads round 0's state (the initial
+    pose's geometry, not updated in the loop), and the teacher reads a detached pose and state (no teacher
+    gradient reaches the pose)."""
+
+    def refinement_state(self, rounds: list[LoopRound]) -> GeometricState | None:
+        return rounds[0].state
+
+    def teacher_view(self, pose: PoseEstimate | None, state: GeometricState | None) -> tuple[PoseEstimate | None, GeometricState | None]:
+        if pose is not None:
+            pose = dataclasses.replace(pose, transform=pose.transform.detach())
+        if state is not None:
+            state = dataclasses.replace(
+                state, transform=state.transform.detach(), residual=state.residual.detach(),
+                point_depth=state.point_depth.detach(), front_gap=state.front_gap.detach(),
+            )
+        return pose, state

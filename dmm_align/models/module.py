@@ -25,7 +25,7 @@ from dmm_align.models.base import (
     TeacherInput,
 )
 from dmm_align.models.features import PairFeatures
-from dmm_align.models.loop import LoopRound, LoopSettings
+from dmm_align.models.loop import Coupling, FullCoupling, LoopRound, LoopSettings
 from dmm_align.models.matching.coarse import CoarseMatches
 from dmm_align.models.matching.fine import LocalAssignment
 from dmm_align.models.pose_solvers import PoseSolver
@@ -53,6 +53,7 @@ class RegistrationModule(L.LightningModule):
         teacher: the training-time teacher (losses only; gone at inference).
         pose_solver: the evaluation pose solver (PnP-RANSAC).
         loop: the loop's settings; ``loop.iterations`` = L refinement rounds (0: open loop).
+        coupling: which state the refinement and which pose the teacher read (default: full coupling).
         loss_weights: lambda per named loss term; every term a stage emits must have one.
         optimizer: a partial of a torch optimizer (``_partial_: true`` in the config).
         scheduler: a partial of a torch LR scheduler, stepped per epoch.
@@ -75,6 +76,7 @@ class RegistrationModule(L.LightningModule):
         teacher: Teacher,
         pose_solver: PoseSolver,
         loop: LoopSettings | None = None,
+        coupling: Coupling | None = None,
         loss_weights: dict[str, float] | None = None,
         optimizer: Callable[..., torch.optim.Optimizer] | None = None,
         scheduler: Callable[..., Any] | None = None,
@@ -94,6 +96,7 @@ class RegistrationModule(L.LightningModule):
         self.teacher = teacher
         self.pose_solver = pose_solver
         self.loop = loop or LoopSettings()
+        self.coupling = coupling if coupling is not None else FullCoupling()
         self.loss_weights = dict(loss_weights or {})
         self.optimizer_factory = optimizer
         self.scheduler_factory = scheduler
@@ -158,7 +161,7 @@ class RegistrationModule(L.LightningModule):
         rounds = [self._round(0, batch, feats, assignment, None, self.loop.iterations > 0 or teacher_reads_pose)]
         for index in range(1, self.loop.iterations + 1):
             with stage_range("refine"):
-                refined = self.refinement(assignment, rounds[-1].state, batch, feats)
+                refined = self.refinement(assignment, self.coupling.refinement_state(rounds), batch, feats)
             assignment = refined.assignment
             needed = index < self.loop.iterations or teacher_reads_pose
             rounds.append(self._round(index, batch, feats, assignment, rounds[-1], needed, refined.losses))
@@ -194,9 +197,10 @@ class RegistrationModule(L.LightningModule):
                                                                      device=batch.cloud_to_image.device), "gt")
             with stage_range("geometry"):
                 gt_state = self.geometry(gt_pose, batch, final.assignment)
-        pose = final.hinge.pose
+        pose, state = self.coupling.teacher_view(final.hinge.pose, final.state)
         with stage_range("teacher"):
-            return self.teacher(TeacherInput(batch, feats, final.assignment, pose, final.state, gt_state)).losses
+            inputs = TeacherInput(batch, feats, final.assignment, pose, state, gt_state, self.global_step)
+            return self.teacher(inputs).losses
 
     def solve_pose(self, final: LoopRound, batch: PairBatch, stage: str) -> PoseEstimate:
         """Stage 7: the protocol's PnP-RANSAC on the final correspondences (cheaper during validation)."""
