@@ -2,8 +2,9 @@
 convolution), with gradients to the pose and the points.
 
 Each point in front of the camera is projected at the output resolution and splatted bilinearly into its four
-neighbouring pixels with weight ``bilinear * exp(-(z - z_near) / tau)``, a soft z-test: the nearest surface
-dominates a pixel, while every point keeps a gradient (a hard z-buffer has none). The splatted depth and
+neighbouring pixels with weight ``bilinear * exp(-(z - z_near) / tau)``, ``z_near`` the nearest point splatted
+into that pixel: a soft z-test, the nearest surface dominates a pixel, while every point keeps a gradient (a
+hard z-buffer has none). The splatted depth and
 weight are then spread by a normalized convolution with a Gaussian (``sum K * w z / sum K * w``), which fills
 the holes between projected points. Everything is batched tensor arithmetic (``index_add`` and ``conv2d``):
 no loop over pixels or points, the same on CPU and GPU.
@@ -103,23 +104,28 @@ def densify_depth(
     scale = torch.tensor([out_w / width, out_h / height], dtype=dtype, device=device)
     k = intrinsics[point_batch].to(dtype)
     uv = (cam[:, :2] / z_safe[:, None] * k[:, [0, 1], [0, 1]] + k[:, :2, 2]) * scale - 0.5  # output pixel centres
-    # soft z-test relative to each sample's nearest point, so the exponent stays in range
-    near = torch.full((batch,), float("inf"), dtype=dtype, device=device)
-    near = near.scatter_reduce(0, point_batch, torch.where(front, z, torch.full_like(z, float("inf"))).detach(), "amin")
-    near = torch.where(torch.isfinite(near), near, torch.zeros_like(near))
-    soft = torch.exp(-(z_safe - near[point_batch]).clamp_min(0.0) / tau) * front
     x0, y0 = uv[:, 0].floor(), uv[:, 1].floor()
     fx, fy = uv[:, 0] - x0, uv[:, 1] - y0
-    weight_sum = torch.zeros(batch * out_h * out_w, dtype=dtype, device=device)
-    depth_sum = torch.zeros_like(weight_sum)
-    count_sum = torch.zeros_like(weight_sum)
-    for dx, dy, corner in ((0, 0, (1 - fx) * (1 - fy)), (1, 0, fx * (1 - fy)), (0, 1, (1 - fx) * fy), (1, 1, fx * fy)):
+    corners = []
+    for dx, dy, bilinear in ((0, 0, (1 - fx) * (1 - fy)), (1, 0, fx * (1 - fy)), (0, 1, (1 - fx) * fy), (1, 1, fx * fy)):
         col, row = (x0 + dx).long(), (y0 + dy).long()
         inside = front & (col >= 0) & (col < out_w) & (row >= 0) & (row < out_h)
         flat = (point_batch * out_h + row.clamp(0, out_h - 1)) * out_w + col.clamp(0, out_w - 1)
-        hit = corner * inside
-        weight_sum = weight_sum.index_add(0, flat, hit * soft)
-        depth_sum = depth_sum.index_add(0, flat, hit * soft * z_safe)
+        corners.append((flat, bilinear * inside, inside))
+    # the soft z-test is relative to the nearest point splatted into each pixel: its surface weighs 1 there,
+    # one tau behind it 1 / e, whatever the depth of the rest of the scene
+    cells = batch * out_h * out_w
+    near = torch.full((cells,), float("inf"), dtype=dtype, device=device)
+    for flat, _, inside in corners:
+        near = near.scatter_reduce(0, flat, torch.where(inside, z_safe, torch.full_like(z_safe, float("inf"))), "amin")
+    weight_sum = torch.zeros(cells, dtype=dtype, device=device)
+    depth_sum = torch.zeros_like(weight_sum)
+    count_sum = torch.zeros_like(weight_sum)
+    for flat, hit, inside in corners:
+        gap = torch.where(inside, z_safe - near[flat], torch.zeros_like(z_safe))
+        weight = hit * torch.exp(-gap.clamp_min(0.0) / tau)
+        weight_sum = weight_sum.index_add(0, flat, weight)
+        depth_sum = depth_sum.index_add(0, flat, weight * z_safe)
         count_sum = count_sum.index_add(0, flat, hit)
     kernel = gaussian_kernel(sigma_px, dtype, device)
     pad = kernel.shape[-1] // 2

@@ -21,8 +21,10 @@ makes z easy to denoise):
   stop-gradient target, ``1/2 |z - sg(z - w m (eps_hat - eps))|^2``; and, where the pose carries a gradient
   (coupling ``full``), the teacher's denoising error under the estimated pose's G,
   ``w m |eps_phi(z_t, G(T), t) - eps|^2`` with the teacher's weights held fixed, reaches the pose through
-  the differentiable D, V and R, and from the pose the hinge's inputs (the matcher's weights). With a
-  detached pose (coupling ``uncoupled``) that path is cut.
+  the differentiable D, V and R, and from the pose the hinge's inputs: the final round's rows (the matrix
+  diffusion's denoiser and the hinge's heads; the diffusion reads the fine rows detached) or, without a
+  refinement round, the matcher's weights. With a detached pose (coupling ``uncoupled``) that path is cut,
+  so the logged ``distill`` value (which then lacks the pose-path term) is not comparable between the two.
 
 The variants (Table 6 rows) are the classes here: which channels of G the teacher reads, and the mask m.
 """
