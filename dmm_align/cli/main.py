@@ -23,6 +23,7 @@ Commands:
   register    the camera pose of your own image in your own cloud (e.g. `dmm-align register --image IMG
               --cloud CLOUD.ply --intrinsics K.txt --ckpt MODEL.ckpt`)
   export      an inference checkpoint without the training-only teacher (`dmm-align export CKPT --out OUT`)
+  tables      the paper's Tables 1-6 from a sweep's run folders (`dmm-align tables SWEEP_DIR --table 5`)
 
 `dmm-align train --help` and `dmm-align eval --help` list the config groups and their options.
 Each run writes into its Hydra run folder (move it with hydra.run.dir=...): config.yaml, metrics.json,
@@ -61,6 +62,9 @@ def build_parser() -> argparse.ArgumentParser:
     from dmm_align.cli import export
 
     export.add_parser(sub)
+    from dmm_align.cli import tables
+
+    tables.add_parser(sub)
     return parser
 
 
