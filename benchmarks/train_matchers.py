@@ -360,6 +360,8 @@ def write_readme(records: list[dict[str, Any]]) -> None:
         ("DPnP", "dpnp.md"),
         ("Training-step profile", "step_profile.md"),
         ("Table 5: the differentiable hinge (interim)", "table5.md"),
+        ("Hinge diagnostics", "hinge_diagnostics.md"),
+        ("Refinement cost", "refinement_cost.md"),
     )
     for title, name in sections:
         path = ROOT / "benchmarks" / "results" / name
