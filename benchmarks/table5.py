@@ -1,7 +1,7 @@
 """Table 5 (the differentiable hinge) from the training records, beside the paper's numbers.
 
     python benchmarks/table5.py                      # tables from benchmarks/results/train_records.json
-    python benchmarks/table5.py --budget bench_redkitchen_table5 --dataset redkitchen
+    python benchmarks/table5.py --evals benchmarks/runs/redkitchen/bench_redkitchen_table5_eval
 
 The rows are trained by ``benchmarks/train_matchers.py`` (one budget, every row, each seed fine-tuning its own
 trained partial_ds_dustbin checkpoint: ``conf/experiment/bench_redkitchen_table5.yaml``):
@@ -14,7 +14,10 @@ IR / FMR / RR are the protocol's (PnP-RANSAC on the final correspondences); "RR 
 pose on the same pairs (``metrics.json``'s ``extra_poses.dpnp``), absent for the row without a hinge. These
 rows are interim: they switch the axes that exist (partial DS + dustbin, no matrix diffusion, no teacher), so
 they are not the paper's rows, whose numbers (7-Scenes, the full model's other axes on) stand beside them for
-reference. Writes ``benchmarks/results/table5.{json,md}``.
+reference. With ``--evals DIR`` (folders ``<preset>-s<seed>`` with ``pairs.jsonl``: ``dmm-align eval
+ckpt_path=<the run's last.ckpt> seed=<its seed> data.max_pairs.test=null``), each hinge row also gets its
+difference to the row without a hinge with a 95 % paired bootstrap interval over pairs and seeds
+(``benchmarks/compare.py``). Writes ``benchmarks/results/table5.{json,md}``.
 """
 
 from __future__ import annotations
@@ -28,6 +31,7 @@ from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import ROOT, markdown_table, write_json  # noqa: E402
+from compare import compare, load_run  # noqa: E402
 
 RECORDS = ROOT / "benchmarks" / "results" / "train_records.json"
 OUT = ROOT / "benchmarks" / "results" / "table5"
@@ -88,14 +92,39 @@ def table(records: list[dict[str, Any]], dataset: str, budget: str) -> dict[str,
     return {"dataset": dataset, "budget": budget, "rows": rows}
 
 
+def add_intervals(result: dict[str, Any], evals: Path) -> None:
+    """Each hinge row's RR and IR minus the row without a hinge, with a 95 % paired bootstrap interval."""
+    def runs(row: dict[str, Any]) -> list[Any]:
+        return [load_run(evals / f"{row['preset']}-s{seed}") for seed in row["seeds"]]
+
+    base = result["rows"][0]
+    for row in result["rows"][1:]:
+        row["vs_without_hinge"] = {
+            metric: {key: value for key, value in compare(runs(base), runs(row), metric).items()
+                     if key in ("difference", "interval", "beyond_noise", "num_pairs", "resamples")}
+            for metric in ("RR", "IR")
+        }
+    result["evals"] = str(evals)
+
+
+def _difference(row: dict[str, Any], metric: str) -> str:
+    found = (row.get("vs_without_hinge") or {}).get(metric)
+    if found is None:
+        return "-"
+    low, high = found["interval"]
+    return f"{100 * found['difference']:+.1f} [{100 * low:+.1f}, {100 * high:+.1f}]"
+
+
 def markdown(result: dict[str, Any]) -> str:
-    headers = ["Hinge variant", "preset", "IR (%)", "FMR (%)", "RR (%)", "RR DPnP (%)", "paper IR / FMR / RR"]
+    headers = ["Hinge variant", "preset", "IR (%)", "FMR (%)", "RR (%)", "RR DPnP (%)", "RR - without hinge",
+               "IR - without hinge", "paper IR / FMR / RR"]
     body = []
     for row in result["rows"]:
         paper = row["paper"]
         body.append([
             row["row"], f"`{row['preset']}`", _cell(row["IR"]), _cell(row["FMR"]), _cell(row["RR"]),
-            _cell(row["RR_dpnp"]), f"{paper['IR']} / {paper['FMR']} / {paper['RR']} (paper)",
+            _cell(row["RR_dpnp"]), _difference(row, "RR"), _difference(row, "IR"),
+            f"{paper['IR']} / {paper['FMR']} / {paper['RR']} (paper)",
         ])
     seeds = sorted({s for row in result["rows"] for s in row["seeds"]})
     pairs = sorted({n for row in result["rows"] for n in row["num_pairs"]})
@@ -107,9 +136,12 @@ def markdown(result: dict[str, Any]) -> str:
         f"{'/'.join(map(str, pairs)) or '-'} test pairs, commits {', '.join(commits) or '-'}. Each cell: mean +- std "
         "over seeds (each seed's value). RR: PnP-RANSAC (the protocol); RR DPnP: the hinge's own pose. The "
         "paper's numbers are its Table 5 on 7-Scenes with every other axis of the full model on; these rows "
-        "switch only the axes that exist (partial DS + dustbin, no matrix diffusion, no teacher).",
+        "switch only the axes that exist (partial DS + dustbin, no matrix diffusion, no teacher). The "
+        "differences to the row without a hinge are in points, with a 95 % paired bootstrap interval over the "
+        "pairs and the seeds (`benchmarks/compare.py`, per-pair results of each checkpoint re-evaluated).",
         "",
-        "`python benchmarks/table5.py` (from `benchmarks/results/train_records.json`)",
+        "`python benchmarks/table5.py" + (f" --evals {result['evals']}" if result.get("evals") else "")
+        + "` (from `benchmarks/results/train_records.json`)",
         "",
         markdown_table(headers, body),
     ]
@@ -121,11 +153,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--dataset", default="redkitchen")
     parser.add_argument("--budget", default="bench_redkitchen_table5")
     parser.add_argument("--records", type=Path, default=RECORDS, help="the training records (JSON list)")
+    parser.add_argument("--evals", type=Path, default=None,
+                        help="folder of <preset>-s<seed> evaluations with pairs.jsonl (adds the intervals)")
     args = parser.parse_args(argv)
     if not args.records.is_file():
         parser.error(f"{args.records}: no training records")
     records = json.loads(args.records.read_text())
     result = table(records, args.dataset, args.budget)
+    if args.evals is not None:
+        add_intervals(result, args.evals)
     write_json(OUT.with_suffix(".json"), result)
     OUT.with_suffix(".md").write_text(markdown(result))
     print(markdown(result))
