@@ -21,6 +21,9 @@ ckpt_path: null
 split: test
 # replace the fine stage by a random point of the patch per pixel: chance on this model's coarse stage
 fine_chance: false
+# with ckpt_path: keys of the checkpoint's stored model config to change for this evaluation, e.g.
+# +model_override.loop.iterations=0 (the refinement off) or +model_override.refinement.start_step=100
+model_override: {}
 test_ransac_iterations: ${protocol.ransac_iterations}
 
 hydra:

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import logging
 import warnings
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
@@ -67,7 +67,9 @@ def build_model(cfg: DictConfig) -> RegistrationModule:
 FINE_CHANCE_FORMULATION = "dmm_align.models.matching.formulations.RandomAssignment"
 
 
-def load_model_from_checkpoint(path: str | Path, fine_chance_seed: int | None = None) -> RegistrationModule:
+def load_model_from_checkpoint(
+    path: str | Path, fine_chance_seed: int | None = None, model_override: Mapping[str, Any] | None = None
+) -> RegistrationModule:
     """Rebuilds a model from a checkpoint alone: its stored config (migrated to the current layout), then
     its weights, in eval mode. The file is read with :func:`dmm_align.checkpoints.read_checkpoint` (no code
     runs).
@@ -77,6 +79,10 @@ def load_model_from_checkpoint(path: str | Path, fine_chance_seed: int | None = 
         fine_chance_seed: when set, the model is built with the fine formulation replaced by a random point
             of the patch per pixel (``RandomAssignment`` with this seed) and loads every weight but the
             formulation's: chance on this checkpoint's own coarse stage.
+        model_override: keys of the stored model config to change before building it (nested, as
+            ``{"loop": {"iterations": 0}}``): inference settings such as the loop's rounds or the
+            refinement's start timestep. Every key must exist in the stored config, and the weights must
+            still fit the model it builds.
     """
     path = Path(path)
     checkpoint = read_checkpoint(path)
@@ -92,6 +98,8 @@ def load_model_from_checkpoint(path: str | Path, fine_chance_seed: int | None = 
     state_dict = migrate_state_dict(checkpoint["state_dict"], version)
     if fine_chance_seed is not None:
         config, state_dict = _with_fine_chance(config, state_dict, fine_chance_seed, path)
+    if model_override:
+        config = _with_model_override(config, model_override, path)
     try:
         model = instantiate(OmegaConf.create(config).model, _convert_="partial")
     except Exception as error:  # a config of another version or of a foreign project: say which file
@@ -99,6 +107,33 @@ def load_model_from_checkpoint(path: str | Path, fine_chance_seed: int | None = 
     _load_weights(model, state_dict, path)
     model.run_config = config
     return model.eval()
+
+
+_MISSING = object()
+
+
+def _with_model_override(config: dict[str, Any], override: Mapping[str, Any], path: Path) -> dict[str, Any]:
+    """The stored config with ``override`` merged into its model; a key the stored model config lacks is an
+    error naming it (a typo would otherwise evaluate the unchanged model)."""
+    stored = OmegaConf.create(config)
+    for key in _leaf_keys(override):
+        if OmegaConf.select(stored.model, key, default=_MISSING) is _MISSING:
+            raise CheckpointError(f"{path}: model_override.{key}: the checkpoint's model config has no key {key!r}")
+    model = OmegaConf.merge(stored.model, OmegaConf.create(dict(override)))
+    stored.model = model
+    return OmegaConf.to_container(stored, resolve=False)  # type: ignore[return-value]
+
+
+def _leaf_keys(tree: Mapping[str, Any], prefix: str = "") -> list[str]:
+    """The dotted keys of a nested mapping's leaves: ``{"a": {"b": 1}}`` -> ``["a.b"]``."""
+    keys: list[str] = []
+    for key, value in tree.items():
+        dotted = f"{prefix}{key}"
+        if isinstance(value, Mapping) and value:
+            keys.extend(_leaf_keys(value, dotted + "."))
+        else:
+            keys.append(dotted)
+    return keys
 
 
 def initialize_from_checkpoint(model: RegistrationModule, path: str | Path) -> list[str]:
@@ -358,7 +393,12 @@ def evaluate(cfg: DictConfig) -> dict[str, Any]:
     datamodule = instantiate(cfg.data, _convert_="partial")
     fine_chance_seed = int(cfg.seed) if cfg.get("fine_chance") else None
     if cfg.get("ckpt_path"):
-        model = load_model_from_checkpoint(cfg.ckpt_path, fine_chance_seed)
+        override = cfg.get("model_override") or {}
+        override = OmegaConf.to_container(override, resolve=True) if isinstance(override, DictConfig) else override
+        model = load_model_from_checkpoint(cfg.ckpt_path, fine_chance_seed, override)
+    elif cfg.get("model_override"):
+        raise ValueError("model_override changes a checkpoint's stored model config: set ckpt_path "
+                         "(for a preset, override model.* directly)")
     elif fine_chance_seed is not None:
         raise ValueError("fine_chance=true evaluates a trained checkpoint: set ckpt_path")
     else:

@@ -22,6 +22,7 @@ def _benchmark_script(name: str) -> ModuleType:
     path = REPO_ROOT / "benchmarks" / f"{name}.py"
     spec = importlib.util.spec_from_file_location(f"{name}_under_test", path)
     module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # dataclasses look their module up there
     sys.path.insert(0, str(path.parent))
     try:
         spec.loader.exec_module(module)
@@ -239,3 +240,29 @@ def test_a_killed_sweep_stops_its_training_run(tmp_path: Path) -> None:
     while _running(child_pid) and time.monotonic() < deadline:
         time.sleep(0.05)
     assert not _running(child_pid), f"the run (pid {child_pid}) outlived its killed sweep"
+
+
+def test_refinement_effect_matched_count_and_paired_interval() -> None:
+    import numpy as np
+    import torch
+
+    from dmm_align.types import Correspondences
+
+    module = _benchmark_script("refinement_effect")
+    corr = Correspondences(torch.zeros(4, 2), torch.arange(12.0).view(4, 3), torch.tensor([0.1, 0.9, 0.5, 0.7]),
+                           torch.zeros(4, dtype=torch.long))
+    top = module.top_weighted(corr, 2)
+    assert top.weights.tolist() == pytest.approx([0.9, 0.7]) and top.points[:, 0].tolist() == [3.0, 9.0]
+    assert len(module.top_weighted(corr, 9)) == 4
+    names = [v.name for v in module.grid_variants(["300", "noise"], [1, 4])]
+    assert names == ["t=300/1", "t=300/4", "noise/1", "noise/4"]
+    assert module.grid_variants(["300"], [4])[0].override == {
+        "loop": {"iterations": 4}, "refinement": {"num_steps": 4, "start_step": 300, "from_noise": False}}
+    # two checkpoints; side b is a + 0.1 on every defined pair; the NaN pair is left out of both sides
+    a = np.array([0.2, 0.4, np.nan, 0.0])
+    same = module.paired_difference([(a, a + 0.1), (a, a + 0.1)], resamples=200)
+    assert same["delta"] == pytest.approx(0.1) and same["low"] == pytest.approx(0.1) and same["high"] == pytest.approx(0.1)
+    assert same["a"] == pytest.approx(0.2)
+    noisy = module.paired_difference([(np.zeros(50), np.random.default_rng(0).normal(0, 1, 50))], resamples=500)
+    assert noisy["low"] < noisy["delta"] < noisy["high"]
+    assert module.paired_difference([(np.array([np.nan]), np.array([1.0]))])["delta"] is None

@@ -73,3 +73,20 @@ def test_eval_of_a_bad_checkpoint_is_one_message_and_exit_code_2(tmp_path: Path,
     output = result.stdout + result.stderr  # Hydra's log handler writes to stdout
     assert result.returncode == 2, output
     assert f"{content}.ckpt" in output and "Traceback" not in output
+
+
+def test_model_override_changes_an_inference_setting_of_the_stored_model() -> None:
+    from dmm_align.tasks import load_model_from_checkpoint
+
+    stored = load_model_from_checkpoint(FIXTURE)
+    changed = load_model_from_checkpoint(FIXTURE, model_override={"loop": {"iterations": 2}})
+    assert stored.loop.iterations == 0 and changed.loop.iterations == 2
+    for name, tensor in stored.state_dict().items():
+        assert torch.equal(tensor, changed.state_dict()[name]), name
+
+
+def test_model_override_of_a_key_the_checkpoint_lacks_names_it() -> None:
+    from dmm_align.tasks import load_model_from_checkpoint
+
+    with pytest.raises(CheckpointError, match=r"model_override\.loop\.iteratoins: the checkpoint's model config has no key"):
+        load_model_from_checkpoint(FIXTURE, model_override={"loop": {"iteratoins": 2}})

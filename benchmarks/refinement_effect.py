@@ -1,0 +1,305 @@
+"""What the loop's refinement does on trained checkpoints: the same model with the refinement off and on.
+
+    python benchmarks/refinement_effect.py CKPT [CKPT ...] [--max-pairs N] [--grid] [--steps 1 2 4 8]
+        [--starts 100 300 600 noise] [--set KEY=VALUE ...]
+
+Per checkpoint, on its own test split (the data config stored in it, test-time sampling seeded with its
+training seed, as ``dmm-align eval`` does), every pair runs encode, coarse and fine once, then the loop of
+each variant of the same weights:
+
+- ``off``: ``loop.iterations = 0``, the refinement never runs (the open-loop matcher);
+- ``on``: the loop as the checkpoint was trained (its rounds, start timestep and steps);
+- with ``--grid``, one variant per start (``t=S``: the initial E noised to timestep S, SDEdit-style;
+  ``noise``: pure noise at T) and step count N (N loop rounds, one DDIM step each).
+
+For each variant and pair: IR, the correspondence count, RR of the protocol's PnP-RANSAC pose, and IR at a
+matched count: the N highest-weight correspondences of the variant and of ``off``, N = the smaller of the two
+counts, so a variant cannot raise its IR by keeping fewer matches. Against ``off``, per variant: the paired
+differences of IR, count, RR and matched-count IR, with a 95 % bootstrap interval over the pairs (resampled
+within each checkpoint, the same draws for both sides) and the checkpoints of one group (dataset and preset,
+its seeds) drawn with replacement.
+
+Appends one record per checkpoint to ``benchmarks/results/refinement_effect.json`` (replacing one of the same
+checkpoint path) and rewrites ``refinement_effect.md``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import lightning as L
+import numpy as np
+import torch
+from hydra.utils import instantiate
+from omegaconf import OmegaConf
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import ROOT, append_record, git_commit, machine_info, markdown_table  # noqa: E402
+
+from dmm_align.metrics.registration import THRESHOLD_PRESETS, evaluate_pair  # noqa: E402
+from dmm_align.models.module import RegistrationModule  # noqa: E402
+from dmm_align.tasks import load_model_from_checkpoint  # noqa: E402
+from dmm_align.types import Correspondences, PairBatch  # noqa: E402
+
+RESULTS = ROOT / "benchmarks" / "results" / "refinement_effect"
+METRICS = ("IR", "count", "RR", "IR_matched")
+
+
+@dataclass(frozen=True)
+class Variant:
+    """One way to run the loop on a checkpoint's weights.
+
+    Attributes:
+        name: ``off``, ``on``, or ``t=S/N`` / ``noise/N`` for the grid.
+        override: keys of the stored model config to change (``model_override``).
+    """
+
+    name: str
+    override: dict[str, Any]
+
+
+def grid_variants(starts: list[str], steps: list[int]) -> list[Variant]:
+    """The start timestep x step count grid.
+
+    Example:
+        >>> [v.name for v in grid_variants(["100", "noise"], [1, 2])]
+        ['t=100/1', 't=100/2', 'noise/1', 'noise/2']
+    """
+    variants = []
+    for start in starts:
+        for count in steps:
+            refinement: dict[str, Any] = {"num_steps": count}
+            if start == "noise":
+                refinement["from_noise"] = True
+                name = f"noise/{count}"
+            else:
+                refinement.update(start_step=int(start), from_noise=False)
+                name = f"t={int(start)}/{count}"
+            variants.append(Variant(name, {"loop": {"iterations": count}, "refinement": refinement}))
+    return variants
+
+
+def top_weighted(corr: Correspondences, count: int) -> Correspondences:
+    """The ``count`` highest-weight correspondences (all when there are fewer)."""
+    if len(corr) <= count:
+        return corr
+    keep = torch.argsort(corr.weights, descending=True, stable=True)[:count]
+    entries = None if corr.entries is None else corr.entries[keep]
+    return Correspondences(corr.pixels[keep], corr.points[keep], corr.weights[keep], corr.batch_index[keep], entries)
+
+
+def _ir(batch: PairBatch, b: int, corr: Correspondences, thresholds: Any) -> float:
+    return evaluate_pair(corr, batch.depth[b], batch.intrinsics[b], batch.cloud_to_image[b], batch.points_of(b),
+                         None, thresholds).ir
+
+
+def _pair_rows(model: RegistrationModule, batch: PairBatch, corr: Correspondences, ransac_iterations: int,
+               thresholds: Any) -> list[dict[str, Any]]:
+    """Per sample of the batch: its correspondences (kept for the matched count), IR, count and RR."""
+    pose = model.pose_solver(corr.detach(), batch.intrinsics, batch.batch_size, iterations=ransac_iterations)
+    rows = []
+    for b in range(batch.batch_size):
+        sample = corr.of_sample(b)
+        estimate = pose.transform[b] if bool(pose.success[b]) else None
+        metrics = evaluate_pair(sample, batch.depth[b], batch.intrinsics[b], batch.cloud_to_image[b],
+                                batch.points_of(b), estimate, thresholds)
+        rows.append({"pair_id": batch.pair_id[b], "IR": metrics.ir, "count": len(sample),
+                     "RR": float(metrics.rr_hit), "_corr": sample})
+    return rows
+
+
+def measure(ckpt: Path, variants: list[Variant], max_pairs: int | None, ransac_iterations: int,
+            data_overrides: list[str]) -> dict[str, Any]:
+    """Runs every variant on the checkpoint's test pairs; per variant, per pair the metrics of the module
+    docstring."""
+    base = load_model_from_checkpoint(ckpt)
+    built = {v.name: load_model_from_checkpoint(ckpt, model_override=v.override) if v.override else base
+             for v in variants}
+    cfg = OmegaConf.create(base.run_config)
+    if data_overrides:
+        cfg = OmegaConf.merge(cfg, OmegaConf.from_dotlist(data_overrides))
+    if max_pairs is not None:
+        cfg.data.max_pairs.test = max_pairs
+    L.seed_everything(int(cfg.get("seed", 0)), workers=True, verbose=False)
+    datamodule = instantiate(cfg.data, _convert_="partial")
+    datamodule.setup("test")
+    thresholds = THRESHOLD_PRESETS["matr"]
+    pairs: dict[str, list[dict[str, Any]]] = {v.name: [] for v in variants}
+    seconds = {v.name: 0.0 for v in variants}
+    started = time.perf_counter()
+    with torch.no_grad():
+        for batch in datamodule.test_dataloader():
+            feats = base.encode(batch)
+            assignment = base.fine(batch, feats, base.coarse(batch, feats))
+            for variant in variants:
+                model = built[variant.name]
+                tic = time.perf_counter()
+                final = model.close_loop(batch, feats, assignment, training=False)[-1]
+                seconds[variant.name] += time.perf_counter() - tic
+                pairs[variant.name].extend(
+                    _pair_rows(model, batch, final.hinge.correspondences, ransac_iterations, thresholds))
+            _matched_ir(pairs, len(pairs["off"]) - batch.batch_size, thresholds, batch)
+    for rows in pairs.values():
+        for row in rows:
+            row.pop("_corr", None)
+    return {
+        "checkpoint": str(ckpt),
+        "dataset": str(cfg.data.get("name", "")),
+        "preset": base.preset_name,
+        "seed": cfg.get("seed"),
+        "num_pairs": len(pairs["off"]),
+        "variants": {v.name: {"override": v.override, "loop_seconds": seconds[v.name], "pairs": pairs[v.name]}
+                     for v in variants},
+        "ransac_iterations": ransac_iterations,
+        "seconds": time.perf_counter() - started,
+        "git_commit": git_commit(),
+        "machine": machine_info(),
+        "command": "python benchmarks/refinement_effect.py " + str(ckpt),
+    }
+
+
+def _matched_ir(pairs: dict[str, list[dict[str, Any]]], first: int, thresholds: Any, batch: PairBatch) -> None:
+    """Fills ``IR_matched`` and ``IR_off_matched`` of the batch's rows (from index ``first`` on): each
+    variant's and ``off``'s top-N by weight, N the smaller count of the two (None when N = 0)."""
+    for rows in pairs.values():
+        for b in range(batch.batch_size):
+            row, off = rows[first + b], pairs["off"][first + b]
+            count = min(row["count"], off["count"])
+            if count == 0:
+                row["IR_matched"] = row["IR_off_matched"] = None
+                continue
+            row["IR_matched"] = _ir(batch, b, top_weighted(row["_corr"], count), thresholds)
+            row["IR_off_matched"] = _ir(batch, b, top_weighted(off["_corr"], count), thresholds)
+
+
+# --- summaries ------------------------------------------------------------------------------------------
+
+def _values(record: dict[str, Any], variant: str, metric: str) -> np.ndarray:
+    """(N,) the variant's per-pair values of ``metric`` (NaN where undefined), ``off``'s matched IR for
+    ``IR_off_matched``."""
+    rows = record["variants"][variant]["pairs"]
+    return np.array([np.nan if r[metric] is None else float(r[metric]) for r in rows])
+
+
+def paired_difference(sides: list[tuple[np.ndarray, np.ndarray]], resamples: int = 10_000,
+                      seed: int = 0) -> dict[str, float | None]:
+    """The mean difference b - a over checkpoints of their per-pair means, with a 95 % bootstrap interval.
+
+    Args:
+        sides: per checkpoint, (a, b): (N,) per-pair values of the two sides on the same pairs (NaN:
+            undefined, left out on both).
+
+    Returns:
+        ``{"a", "b", "delta", "low", "high"}``; None entries where nothing is defined.
+    """
+    rng = np.random.default_rng(seed)
+    kept = [(a[np.isfinite(a) & np.isfinite(b)], b[np.isfinite(a) & np.isfinite(b)]) for a, b in sides]
+    kept = [(a, b) for a, b in kept if a.size]
+    if not kept:
+        return {"a": None, "b": None, "delta": None, "low": None, "high": None}
+    replicates = np.empty((len(kept), resamples))
+    for i, (a, b) in enumerate(kept):
+        drawn = rng.integers(0, a.size, size=(resamples, a.size))
+        replicates[i] = (b[drawn] - a[drawn]).mean(axis=1)
+    seeds = rng.integers(0, len(kept), size=(resamples, len(kept)))
+    pooled = np.take_along_axis(replicates.T, seeds, axis=1).mean(axis=1)
+    low, high = np.percentile(pooled, [2.5, 97.5])
+    return {"a": float(np.mean([a.mean() for a, _ in kept])), "b": float(np.mean([b.mean() for _, b in kept])),
+            "delta": float(np.mean([(b - a).mean() for a, b in kept])), "low": float(low), "high": float(high)}
+
+
+def summarize(records: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Per group (dataset, preset) and variant other than ``off``: each metric's paired difference to
+    ``off`` over the group's checkpoints."""
+    groups: dict[tuple[str, str], list[dict[str, Any]]] = {}
+    for record in records:
+        groups.setdefault((record["dataset"], record["preset"]), []).append(record)
+    rows = []
+    for (dataset, preset), members in sorted(groups.items()):
+        names = [n for n in members[0]["variants"] if n != "off" and all(n in m["variants"] for m in members)]
+        for name in names:
+            row: dict[str, Any] = {"dataset": dataset, "preset": preset, "variant": name,
+                                   "seeds": sorted(m["seed"] for m in members),
+                                   "pairs": sum(m["num_pairs"] for m in members)}
+            for metric in ("IR", "count", "RR"):
+                row[metric] = paired_difference([(_values(m, "off", metric), _values(m, name, metric)) for m in members])
+            row["IR_matched"] = paired_difference(
+                [(_values(m, name, "IR_off_matched"), _values(m, name, "IR_matched")) for m in members])
+            rows.append(row)
+    return rows
+
+
+def _cell(stat: dict[str, float | None], scale: float, digits: int) -> str:
+    if stat["delta"] is None:
+        return "-"
+    return (f"{scale * stat['a']:.{digits}f} -> {scale * stat['b']:.{digits}f} "
+            f"({scale * stat['delta']:+.{digits}f} [{scale * stat['low']:+.{digits}f}, {scale * stat['high']:+.{digits}f}])")
+
+
+def write_markdown(records: list[dict[str, Any]]) -> None:
+    headers = ["dataset", "preset", "variant", "seeds", "pairs", "IR % (off -> variant, delta [95 %])",
+               "correspondences", "RR %", "IR % at matched count"]
+    rows = [[r["dataset"], r["preset"], r["variant"], "/".join(map(str, r["seeds"])), str(r["pairs"]),
+             _cell(r["IR"], 100, 1), _cell(r["count"], 1, 1), _cell(r["RR"], 100, 1), _cell(r["IR_matched"], 100, 1)]
+            for r in summarize(records)]
+    commits = sorted({r["git_commit"] for r in records})
+    text = [
+        "# The refinement's effect: the same checkpoint with the refinement off and on",
+        "",
+        "`python benchmarks/refinement_effect.py CKPT ... [--grid]` (its docstring says what each column is). Each "
+        "cell: the mean with the refinement off (`loop.iterations=0`) -> with the variant, and the paired "
+        "difference with its 95 % bootstrap interval over pairs and seeds. `on` is the loop as trained; "
+        "`t=S/N` starts from the initial E noised to timestep S, `noise/N` from pure noise, with N DDIM steps "
+        "(N loop rounds). IR at matched count compares each pair's N highest-weight correspondences of both, "
+        "N the smaller count. Commits: " + ", ".join(commits) + ".",
+        "",
+        markdown_table(headers, rows),
+        "",
+        "Checkpoints: " + ", ".join(f"`{r['checkpoint']}` (seed {r['seed']}, {r['num_pairs']} pairs, "
+                                     f"{r['seconds']:.0f} s)" for r in records) + ".",
+        "",
+    ]
+    RESULTS.with_suffix(".md").write_text("\n".join(text))
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("checkpoints", nargs="+", type=Path)
+    parser.add_argument("--max-pairs", type=int, default=None, help="test pairs per checkpoint (default: all)")
+    parser.add_argument("--ransac-iterations", type=int, default=50000, help="the protocol pose's RANSAC iterations")
+    parser.add_argument("--grid", action="store_true", help="also run the start timestep x step count grid")
+    parser.add_argument("--starts", nargs="+", default=["100", "300", "600", "noise"],
+                        help="grid start timesteps ('noise': pure noise at T)")
+    parser.add_argument("--steps", nargs="+", type=int, default=[1, 2, 4, 8], help="grid step counts")
+    parser.add_argument("--set", dest="overrides", nargs="*", default=[], metavar="KEY=VALUE",
+                        help="overrides of the stored run config, e.g. data.raw_root=/path (data only)")
+    args = parser.parse_args(argv)
+    for override in args.overrides:
+        if not override.startswith("data.") or "=" not in override:
+            parser.error(f"--set {override!r}: expected data.KEY=VALUE")
+    for start in args.starts:
+        if start != "noise" and not start.isdigit():
+            parser.error(f"--starts {start!r}: expected a timestep or 'noise'")
+    variants = [Variant("off", {"loop": {"iterations": 0}}), Variant("on", {})]
+    if args.grid:
+        variants += grid_variants(args.starts, args.steps)
+    records: list[dict[str, Any]] = []
+    for ckpt in args.checkpoints:
+        if not ckpt.is_file():
+            parser.error(f"{ckpt}: no such checkpoint")
+        record = measure(ckpt, variants, args.max_pairs, args.ransac_iterations, args.overrides)
+        records = append_record(RESULTS.with_suffix(".json"), record,
+                                replaces=lambda r, path=str(ckpt): r.get("checkpoint") == path)
+        print(f"{ckpt}: {record['num_pairs']} pairs, {len(variants)} variants in {record['seconds']:.0f} s")
+    write_markdown(records)
+    print(f"wrote {RESULTS.with_suffix('.md').relative_to(ROOT)}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
