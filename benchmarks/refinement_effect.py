@@ -9,6 +9,10 @@ each variant of the same weights:
 
 - ``off``: ``loop.iterations = 0``, the refinement never runs (the open-loop matcher);
 - ``on``: the loop as the checkpoint was trained (its rounds, start timestep and steps);
+- two diagnostics of the conditioning, one refinement round each on the trained settings (never results:
+  they say what the denoiser reads): ``gt_cues``, the cues of the GT pose instead of the round's estimated
+  pose (what the conditioning could carry with a right pose), and ``no_cues``, every cue zeroed (the state of
+  no pose; a denoiser that ignores its cues gives ``on``'s numbers here);
 - with ``--grid``, one variant per start (``t=S``: the initial E noised to timestep S, SDEdit-style;
   ``noise``: pure noise at T) and step count N (N loop rounds, one DDIM step each).
 
@@ -42,9 +46,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import ROOT, append_record, git_commit, machine_info, markdown_table  # noqa: E402
 
 from dmm_align.metrics.registration import THRESHOLD_PRESETS, evaluate_pair  # noqa: E402
+from dmm_align.models.base import HingeInput  # noqa: E402
+from dmm_align.models.features import PairFeatures  # noqa: E402
+from dmm_align.models.matching.fine import LocalAssignment  # noqa: E402
 from dmm_align.models.module import RegistrationModule  # noqa: E402
 from dmm_align.tasks import load_model_from_checkpoint  # noqa: E402
-from dmm_align.types import Correspondences, PairBatch  # noqa: E402
+from dmm_align.types import Correspondences, PairBatch, PoseEstimate  # noqa: E402
 
 RESULTS = ROOT / "benchmarks" / "results" / "refinement_effect"
 METRICS = ("IR", "count", "RR", "IR_matched")
@@ -55,12 +62,15 @@ class Variant:
     """One way to run the loop on a checkpoint's weights.
 
     Attributes:
-        name: ``off``, ``on``, or ``t=S/N`` / ``noise/N`` for the grid.
+        name: ``off``, ``on``, ``gt_cues``, ``no_cues``, or ``t=S/N`` / ``noise/N`` for the grid.
         override: keys of the stored model config to change (``model_override``).
+        cues: ``estimated`` (the loop as built), ``gt`` or ``none``: one refinement round whose cues come from
+            the GT pose, or from no pose.
     """
 
     name: str
     override: dict[str, Any]
+    cues: str = "estimated"
 
 
 def grid_variants(starts: list[str], steps: list[int]) -> list[Variant]:
@@ -91,6 +101,20 @@ def top_weighted(corr: Correspondences, count: int) -> Correspondences:
     keep = torch.argsort(corr.weights, descending=True, stable=True)[:count]
     entries = None if corr.entries is None else corr.entries[keep]
     return Correspondences(corr.pixels[keep], corr.points[keep], corr.weights[keep], corr.batch_index[keep], entries)
+
+
+def refine_once(model: RegistrationModule, batch: PairBatch, feats: PairFeatures, assignment: LocalAssignment,
+                cues: str) -> Correspondences:
+    """One refinement round on the initial assignment with the cues of the GT pose (``gt``) or of no pose
+    (``none``), then extraction and the hinge (no pose solved): the final correspondences."""
+    state = None
+    if cues == "gt":
+        solved = torch.ones(batch.batch_size, dtype=torch.bool, device=batch.cloud_to_image.device)
+        state = model.geometry(PoseEstimate(batch.cloud_to_image, solved, "gt"), batch, assignment)
+    refined = model.refinement(assignment, state, batch, feats).assignment
+    correspondences = model.extraction(refined, batch)
+    hinge = model.hinge(HingeInput(batch, feats, refined, correspondences, None, False, model.global_step))
+    return hinge.correspondences
 
 
 def _ir(batch: PairBatch, b: int, corr: Correspondences, thresholds: Any) -> float:
@@ -139,10 +163,12 @@ def measure(ckpt: Path, variants: list[Variant], max_pairs: int | None, ransac_i
             for variant in variants:
                 model = built[variant.name]
                 tic = time.perf_counter()
-                final = model.close_loop(batch, feats, assignment, training=False)[-1]
+                if variant.cues == "estimated":
+                    corr = model.close_loop(batch, feats, assignment, training=False)[-1].hinge.correspondences
+                else:
+                    corr = refine_once(model, batch, feats, assignment, variant.cues)
                 seconds[variant.name] += time.perf_counter() - tic
-                pairs[variant.name].extend(
-                    _pair_rows(model, batch, final.hinge.correspondences, ransac_iterations, thresholds))
+                pairs[variant.name].extend(_pair_rows(model, batch, corr, ransac_iterations, thresholds))
             _matched_ir(pairs, len(pairs["off"]) - batch.batch_size, thresholds, batch)
     for rows in pairs.values():
         for row in rows:
@@ -254,7 +280,8 @@ def write_markdown(records: list[dict[str, Any]]) -> None:
         "`python benchmarks/refinement_effect.py CKPT ... [--grid]` (its docstring says what each column is). Each "
         "cell: the mean with the refinement off (`loop.iterations=0`) -> with the variant, and the paired "
         "difference with its 95 % bootstrap interval over pairs and seeds. `on` is the loop as trained; "
-        "`t=S/N` starts from the initial E noised to timestep S, `noise/N` from pure noise, with N DDIM steps "
+        "`gt_cues` / `no_cues` (diagnostics, not results): one refinement round with the cues of the GT "
+        "pose / with every cue zeroed. `t=S/N` starts from the initial E noised to timestep S, `noise/N` from pure noise, with N DDIM steps "
         "(N loop rounds). IR at matched count compares each pair's N highest-weight correspondences of both, "
         "N the smaller count. Commits: " + ", ".join(commits) + ".",
         "",
@@ -285,7 +312,8 @@ def main(argv: list[str] | None = None) -> int:
     for start in args.starts:
         if start != "noise" and not start.isdigit():
             parser.error(f"--starts {start!r}: expected a timestep or 'noise'")
-    variants = [Variant("off", {"loop": {"iterations": 0}}), Variant("on", {})]
+    variants = [Variant("off", {"loop": {"iterations": 0}}), Variant("on", {}), Variant("gt_cues", {}, "gt"),
+                Variant("no_cues", {}, "none")]
     if args.grid:
         variants += grid_variants(args.starts, args.steps)
     records: list[dict[str, Any]] = []

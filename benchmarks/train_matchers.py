@@ -362,6 +362,8 @@ def write_readme(records: list[dict[str, Any]]) -> None:
         ("Table 5: the differentiable hinge (interim)", "table5.md"),
         ("Hinge diagnostics", "hinge_diagnostics.md"),
         ("Refinement cost", "refinement_cost.md"),
+        ("Table 4: the matrix diffusion (interim)", "table4.md"),
+        ("Refinement effect", "refinement_effect.md"),
     )
     for title, name in sections:
         path = ROOT / "benchmarks" / "results" / name
