@@ -117,6 +117,17 @@ def refine_once(model: RegistrationModule, batch: PairBatch, feats: PairFeatures
     return hinge.correspondences
 
 
+def shared_fraction(corr: Correspondences, reference: Correspondences) -> float | None:
+    """The share of ``corr``'s (pixel, point) matches that ``reference`` also has (None when ``corr`` is
+    empty): 1 when a refinement left the matches as they were."""
+    if len(corr) == 0:
+        return None
+    def keys(c: Correspondences) -> set[tuple[float, ...]]:
+        rows = torch.cat([c.pixels, c.points], dim=1).double().mul(1e4).round().tolist()
+        return {tuple(r) for r in rows}
+    return len(keys(corr) & keys(reference)) / len(corr)
+
+
 def _ir(batch: PairBatch, b: int, corr: Correspondences, thresholds: Any) -> float:
     return evaluate_pair(corr, batch.depth[b], batch.intrinsics[b], batch.cloud_to_image[b], batch.points_of(b),
                          None, thresholds).ir
@@ -195,6 +206,7 @@ def _matched_ir(pairs: dict[str, list[dict[str, Any]]], first: int, thresholds: 
     for rows in pairs.values():
         for b in range(batch.batch_size):
             row, off = rows[first + b], pairs["off"][first + b]
+            row["shared_with_off"] = shared_fraction(row["_corr"], off["_corr"])
             count = min(row["count"], off["count"])
             if count == 0:
                 row["IR_matched"] = row["IR_off_matched"] = None
@@ -256,6 +268,8 @@ def summarize(records: list[dict[str, Any]]) -> list[dict[str, Any]]:
                 row[metric] = paired_difference([(_values(m, "off", metric), _values(m, name, metric)) for m in members])
             row["IR_matched"] = paired_difference(
                 [(_values(m, name, "IR_off_matched"), _values(m, name, "IR_matched")) for m in members])
+            shared = np.concatenate([_values(m, name, "shared_with_off") for m in members])
+            row["shared_with_off"] = float(np.nanmean(shared)) if np.isfinite(shared).any() else None
             rows.append(row)
     return rows
 
@@ -269,9 +283,10 @@ def _cell(stat: dict[str, float | None], scale: float, digits: int) -> str:
 
 def write_markdown(records: list[dict[str, Any]]) -> None:
     headers = ["dataset", "preset", "variant", "seeds", "pairs", "IR % (off -> variant, delta [95 %])",
-               "correspondences", "RR %", "IR % at matched count"]
+               "correspondences", "RR %", "IR % at matched count", "matches shared with off %"]
     rows = [[r["dataset"], r["preset"], r["variant"], "/".join(map(str, r["seeds"])), str(r["pairs"]),
-             _cell(r["IR"], 100, 1), _cell(r["count"], 1, 1), _cell(r["RR"], 100, 1), _cell(r["IR_matched"], 100, 1)]
+             _cell(r["IR"], 100, 1), _cell(r["count"], 1, 1), _cell(r["RR"], 100, 1), _cell(r["IR_matched"], 100, 1),
+             "-" if r["shared_with_off"] is None else f"{100 * r['shared_with_off']:.1f}"]
             for r in summarize(records)]
     commits = sorted({r["git_commit"] for r in records})
     text = [
@@ -283,7 +298,8 @@ def write_markdown(records: list[dict[str, Any]]) -> None:
         "`gt_cues` / `no_cues` (diagnostics, not results): one refinement round with the cues of the GT "
         "pose / with every cue zeroed. `t=S/N` starts from the initial E noised to timestep S, `noise/N` from pure noise, with N DDIM steps "
         "(N loop rounds). IR at matched count compares each pair's N highest-weight correspondences of both, "
-        "N the smaller count. Commits: " + ", ".join(commits) + ".",
+        "N the smaller count. Matches shared with off: the share of the variant's (pixel, point) matches that "
+        "the refinement-off run also has (100: the refinement changed nothing). Commits: " + ", ".join(commits) + ".",
         "",
         markdown_table(headers, rows),
         "",
