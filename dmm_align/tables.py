@@ -22,7 +22,8 @@ method), the datasets, the metric columns and the paper's numbers::
         latex: null               # the row's name in LaTeX output, when it differs
 
 **Runs** (:func:`find_runs`): every folder under the sweep folder with a ``metrics.json``, an ``error.txt``
-or a run ``config.yaml`` (hidden folders and ``wandb``/``checkpoints`` are skipped). The run's
+or a run ``config.yaml`` (hidden folders, ``wandb``/``checkpoints`` and the stale runs ``dmm-align sweep``
+moved aside, ``<run>.stale-<time>``, are skipped). The run's
 ``config.yaml`` (the resolved config the tasks write) gives its row (``model.name``), seed (``seed``) and
 dataset (``data.name``); ``metrics.json`` (:func:`dmm_align.metrics.report.read_metrics_json`) its numbers,
 and, in schema 2, its ``pairs.jsonl``. A folder without ``metrics.json`` is a failed or unfinished run:
@@ -81,6 +82,7 @@ MEAN = "mean"
 """The key of the mean over scenes (a paper number's ``mean``, the mean column)."""
 DEFAULT_RESAMPLES = 1000
 _SKIP_DIRS = {"wandb", "checkpoints", "__pycache__"}
+_STALE_MARK = ".stale-"  # dmm_align.sweep.STALE_MARK
 _ROW_KEYS = {"name", "ablation", "paper", "quoted", "built", "latex"}
 _SPEC_KEYS = {"table", "label", "title", "caption", "row_header", "datasets", "scenes", "layout", "metrics", "rows"}
 _REQUIRED_SPEC_KEYS = {"table", "label", "title", "datasets", "layout", "metrics", "rows"}
@@ -390,7 +392,8 @@ def find_runs(sweep_dir: str | os.PathLike[str]) -> list[Run]:
         raise TablesError(f"{root}: not a folder (give the folder that holds the sweep's run folders)")
     runs = []
     for folder, dirs, files in os.walk(root):
-        dirs[:] = sorted(d for d in dirs if not d.startswith(".") and d not in _SKIP_DIRS)
+        # a ".stale-" folder is a run `dmm-align sweep` moved aside (its config or code changed): not a run
+        dirs[:] = sorted(d for d in dirs if not d.startswith(".") and d not in _SKIP_DIRS and _STALE_MARK not in d)
         names = set(files)
         if names & {"metrics.json", "error.txt", "config.yaml"}:
             run = _load_run(Path(folder), names)

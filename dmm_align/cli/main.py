@@ -24,6 +24,10 @@ Commands:
               --cloud CLOUD.ply --intrinsics K.txt --ckpt MODEL.ckpt`)
   export      an inference checkpoint without the training-only teacher (`dmm-align export CKPT --out OUT`)
   tables      the paper's Tables 1-6 from a sweep's run folders (`dmm-align tables SWEEP_DIR --table 5`)
+  figure      the paper's Figures 1, 3, 4 as PNG + PDF (`dmm-align figure occlusion RUN_DIR --out fig4`)
+  sweep       a table's rows x seeds as training runs, skipping finished ones and resuming killed ones
+              (`dmm-align sweep table4 data=redkitchen experiment=bench_redkitchen_hour seeds=0,1 jobs=2`)
+  sweep-job   one run of a sweep's plan (started by `dmm-align sweep` through a Hydra launcher)
 
 `dmm-align train --help` and `dmm-align eval --help` list the config groups and their options.
 Each run writes into its Hydra run folder (move it with hydra.run.dir=...): config.yaml, metrics.json,
@@ -65,6 +69,14 @@ def build_parser() -> argparse.ArgumentParser:
     from dmm_align.cli import tables
 
     tables.add_parser(sub)
+    from dmm_align.cli import figures
+
+    figures.add_parser(sub)
+    from dmm_align.cli import sweep
+
+    sweep.add_parser(sub)
+    sub.add_parser("sweep-job", help="one run of a sweep's plan (Hydra overrides; started by `dmm-align sweep`)",
+                   add_help=False)
     return parser
 
 
@@ -74,6 +86,16 @@ def main(argv: Sequence[str] | None = None) -> int:
         command = argv[0]
         sys.argv = [f"dmm-align {command}", *argv[1:]]
         _hydra_command(command)
+        return 0
+    if argv and argv[0] == "sweep":  # its own parser: settings and train overrides are mixed KEY=VALUE words
+        from dmm_align.cli.sweep import main as sweep_main
+
+        return sweep_main(argv[1:])
+    if argv and argv[0] == "sweep-job":
+        from dmm_align.cli.sweep import sweep_job_entry
+
+        sys.argv = ["dmm-align sweep-job", *argv[1:]]
+        sweep_job_entry()
         return 0
     parser = build_parser()
     args = parser.parse_args(argv)
