@@ -158,8 +158,7 @@ def measure(ckpt: Path, variants: list[Variant], max_pairs: int | None, ransac_i
     cfg = OmegaConf.create(base.run_config)
     if data_overrides:
         cfg = OmegaConf.merge(cfg, OmegaConf.from_dotlist(data_overrides))
-    if max_pairs is not None:
-        cfg.data.max_pairs.test = max_pairs
+    cfg.data.max_pairs.test = max_pairs  # None: every test pair, whatever the training run tested on
     L.seed_everything(int(cfg.get("seed", 0)), workers=True, verbose=False)
     datamodule = instantiate(cfg.data, _convert_="partial")
     datamodule.setup("test")
