@@ -1,6 +1,7 @@
 """What the loop's refinement does on trained checkpoints: the same model with the refinement off and on.
 
-    python benchmarks/refinement_effect.py CKPT [CKPT ...] [--max-pairs N] [--grid] [--steps 1 2 4 8]
+    python benchmarks/refinement_effect.py CKPT [CKPT ...] [--max-pairs N]
+    python benchmarks/refinement_effect.py CKPT --grid [--steps 1 2 4 8]
         [--starts 100 300 600 noise] [--set KEY=VALUE ...]
 
 Per checkpoint, on its own test split (the data config stored in it, test-time sampling seeded with its
@@ -13,7 +14,7 @@ each variant of the same weights:
   they say what the denoiser reads): ``gt_cues``, the cues of the GT pose instead of the round's estimated
   pose (what the conditioning could carry with a right pose), and ``no_cues``, every cue zeroed (the state of
   no pose; a denoiser that ignores its cues gives ``on``'s numbers here);
-- with ``--grid``, one variant per start (``t=S``: the initial E noised to timestep S, SDEdit-style;
+- with ``--grid`` instead (and ``off``), one variant per start (``t=S``: the initial E noised to timestep S, SDEdit-style;
   ``noise``: pure noise at T) and step count N (N loop rounds, one DDIM step each).
 
 For each variant and pair: IR, the correspondence count, RR of the protocol's PnP-RANSAC pose, and IR at a
@@ -45,7 +46,7 @@ from omegaconf import OmegaConf
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import ROOT, append_record, git_commit, machine_info, markdown_table  # noqa: E402
 
-from dmm_align.metrics.registration import THRESHOLD_PRESETS, evaluate_pair  # noqa: E402
+from dmm_align.metrics.registration import THRESHOLD_PRESETS, correspondence_residuals, evaluate_pair  # noqa: E402
 from dmm_align.models.base import HingeInput  # noqa: E402
 from dmm_align.models.features import PairFeatures  # noqa: E402
 from dmm_align.models.matching.fine import LocalAssignment  # noqa: E402
@@ -128,6 +129,19 @@ def shared_fraction(corr: Correspondences, reference: Correspondences) -> float 
     return len(keys(corr) & keys(reference)) / len(corr)
 
 
+def spread(corr: Correspondences, batch: PairBatch, b: int, inlier_m: float) -> dict[str, float | None]:
+    """How the pair's matches spread, which decides whether IR carries into RR: the share of distinct 3D
+    points among them, the inliers' count (3D residual under the GT pose below ``inlier_m``) and the inliers'
+    RMS distance to their centroid in the image (pixels; None with fewer than two inliers)."""
+    if len(corr) == 0:
+        return {"distinct_points": None, "inliers": 0, "inlier_spread_px": None}
+    residual, _ = correspondence_residuals(corr, batch.depth[b], batch.intrinsics[b], batch.cloud_to_image[b])
+    inliers = corr.pixels[residual < inlier_m].double()
+    distinct = torch.unique(corr.points, dim=0).shape[0] / len(corr)
+    rms = None if len(inliers) < 2 else float((inliers - inliers.mean(0)).square().sum(1).mean().sqrt())
+    return {"distinct_points": distinct, "inliers": int(len(inliers)), "inlier_spread_px": rms}
+
+
 def _ir(batch: PairBatch, b: int, corr: Correspondences, thresholds: Any) -> float:
     return evaluate_pair(corr, batch.depth[b], batch.intrinsics[b], batch.cloud_to_image[b], batch.points_of(b),
                          None, thresholds).ir
@@ -144,7 +158,7 @@ def _pair_rows(model: RegistrationModule, batch: PairBatch, corr: Correspondence
         metrics = evaluate_pair(sample, batch.depth[b], batch.intrinsics[b], batch.cloud_to_image[b],
                                 batch.points_of(b), estimate, thresholds)
         rows.append({"pair_id": batch.pair_id[b], "IR": metrics.ir, "count": len(sample),
-                     "RR": float(metrics.rr_hit), "_corr": sample})
+                     "RR": float(metrics.rr_hit), **spread(sample, batch, b, thresholds.inlier_m), "_corr": sample})
     return rows
 
 
@@ -220,7 +234,7 @@ def _values(record: dict[str, Any], variant: str, metric: str) -> np.ndarray:
     """(N,) the variant's per-pair values of ``metric`` (NaN where undefined), ``off``'s matched IR for
     ``IR_off_matched``."""
     rows = record["variants"][variant]["pairs"]
-    return np.array([np.nan if r[metric] is None else float(r[metric]) for r in rows])
+    return np.array([np.nan if r.get(metric) is None else float(r[metric]) for r in rows])
 
 
 def paired_difference(sides: list[tuple[np.ndarray, np.ndarray]], resamples: int = 10_000,
@@ -250,15 +264,23 @@ def paired_difference(sides: list[tuple[np.ndarray, np.ndarray]], resamples: int
             "delta": float(np.mean([(b - a).mean() for a, b in kept])), "low": float(low), "high": float(high)}
 
 
-def summarize(records: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    """Per group (dataset, preset) and variant other than ``off``: each metric's paired difference to
-    ``off`` over the group's checkpoints."""
+def record_kind(record: dict[str, Any]) -> str:
+    """``grid`` for a record of the start x steps grid (its variants are named ``t=S/N`` / ``noise/N``),
+    ``main`` for one of off / on and the cue diagnostics."""
+    return record.get("kind") or ("grid" if any("/" in name for name in record["variants"]) else "main")
+
+
+def summarize(records: list[dict[str, Any]], kind: str = "main") -> list[dict[str, Any]]:
+    """Per group (dataset, preset) of the records of ``kind`` and per variant other than ``off`` (for
+    ``grid``: only the grid's): each metric's paired difference to ``off`` over the group's checkpoints."""
     groups: dict[tuple[str, str], list[dict[str, Any]]] = {}
     for record in records:
-        groups.setdefault((record["dataset"], record["preset"]), []).append(record)
+        if record_kind(record) == kind:
+            groups.setdefault((record["dataset"], record["preset"]), []).append(record)
     rows = []
     for (dataset, preset), members in sorted(groups.items()):
-        names = [n for n in members[0]["variants"] if n != "off" and all(n in m["variants"] for m in members)]
+        names = [n for n in members[0]["variants"] if n != "off" and all(n in m["variants"] for m in members)
+                 and (kind == "main" or "/" in n)]
         for name in names:
             row: dict[str, Any] = {"dataset": dataset, "preset": preset, "variant": name,
                                    "seeds": sorted(m["seed"] for m in members),
@@ -267,6 +289,8 @@ def summarize(records: list[dict[str, Any]]) -> list[dict[str, Any]]:
                 row[metric] = paired_difference([(_values(m, "off", metric), _values(m, name, metric)) for m in members])
             row["IR_matched"] = paired_difference(
                 [(_values(m, name, "IR_off_matched"), _values(m, name, "IR_matched")) for m in members])
+            for metric in ("inliers", "inlier_spread_px", "distinct_points"):
+                row[metric] = paired_difference([(_values(m, "off", metric), _values(m, name, metric)) for m in members])
             shared = np.concatenate([_values(m, name, "shared_with_off") for m in members])
             row["shared_with_off"] = float(np.nanmean(shared)) if np.isfinite(shared).any() else None
             rows.append(row)
@@ -280,32 +304,69 @@ def _cell(stat: dict[str, float | None], scale: float, digits: int) -> str:
             f"({scale * stat['delta']:+.{digits}f} [{scale * stat['low']:+.{digits}f}, {scale * stat['high']:+.{digits}f}])")
 
 
-def write_markdown(records: list[dict[str, Any]]) -> None:
+def _main_table(records: list[dict[str, Any]]) -> str:
     headers = ["dataset", "preset", "variant", "seeds", "pairs", "IR % (off -> variant, delta [95 %])",
-               "correspondences", "RR %", "IR % at matched count", "matches shared with off %"]
+               "RR %", "IR % at matched count", "correspondences", "matches shared with off %", "inliers",
+               "inliers' image spread (px)", "distinct points %"]
     rows = [[r["dataset"], r["preset"], r["variant"], "/".join(map(str, r["seeds"])), str(r["pairs"]),
-             _cell(r["IR"], 100, 1), _cell(r["count"], 1, 1), _cell(r["RR"], 100, 1), _cell(r["IR_matched"], 100, 1),
-             "-" if r["shared_with_off"] is None else f"{100 * r['shared_with_off']:.1f}"]
-            for r in summarize(records)]
+             _cell(r["IR"], 100, 1), _cell(r["RR"], 100, 1), _cell(r["IR_matched"], 100, 1), _cell(r["count"], 1, 1),
+             "-" if r["shared_with_off"] is None else f"{100 * r['shared_with_off']:.1f}",
+             _cell(r["inliers"], 1, 1), _cell(r["inlier_spread_px"], 1, 0), _cell(r["distinct_points"], 100, 1)]
+            for r in summarize(records, "main")]
+    return markdown_table(headers, rows)
+
+
+def _grid_table(record: dict[str, Any]) -> str:
+    """One checkpoint's grid: a row per start, a column per step count; each cell IR / RR (%) and the share
+    of matches shared with off."""
+    rows = {r["variant"]: r for r in summarize([record], "grid")}
+    starts = list(dict.fromkeys(name.split("/")[0] for name in rows))
+    steps = list(dict.fromkeys(int(name.split("/")[1]) for name in rows))
+    off_ir = np.nanmean(_values(record, "off", "IR"))
+    off_rr = np.nanmean(_values(record, "off", "RR"))
+
+    def cell(row: dict[str, Any] | None) -> str:
+        if row is None or row["IR"]["b"] is None:
+            return "-"
+        shared = "-" if row["shared_with_off"] is None else f"{100 * row['shared_with_off']:.0f}"
+        return f"{100 * row['IR']['b']:.1f} / {100 * row['RR']['b']:.1f} ({shared})"
+
+    body = [[start, *(cell(rows.get(f"{start}/{n}")) for n in steps)] for start in starts]
+    caption = (f"`{record['checkpoint']}` ({record['dataset']}, `{record['preset']}`, seed {record['seed']}, "
+               f"{record['num_pairs']} pairs); refinement off: IR {100 * off_ir:.1f} %, RR {100 * off_rr:.1f} %. "
+               "Each cell: IR / RR (%) and, in brackets, the share of matches shared with off (%).")
+    return caption + "\n\n" + markdown_table(["start \\ DDIM steps", *map(str, steps)], body)
+
+
+def write_markdown(records: list[dict[str, Any]]) -> None:
     commits = sorted({r["git_commit"] for r in records})
     text = [
         "# The refinement's effect: the same checkpoint with the refinement off and on",
         "",
-        "`python benchmarks/refinement_effect.py CKPT ... [--grid]` (its docstring says what each column is). Each "
+        "`python benchmarks/refinement_effect.py CKPT ...` (its docstring says what each column is). Each "
         "cell: the mean with the refinement off (`loop.iterations=0`) -> with the variant, and the paired "
         "difference with its 95 % bootstrap interval over pairs and seeds. `on` is the loop as trained; "
         "`gt_cues` / `no_cues` (diagnostics, not results): one refinement round with the cues of the GT "
-        "pose / with every cue zeroed. `t=S/N` starts from the initial E noised to timestep S, `noise/N` from pure noise, with N DDIM steps "
-        "(N loop rounds). IR at matched count compares each pair's N highest-weight correspondences of both, "
-        "N the smaller count. Matches shared with off: the share of the variant's (pixel, point) matches that "
-        "the refinement-off run also has (100: the refinement changed nothing). Commits: " + ", ".join(commits) + ".",
+        "pose / with every cue zeroed. IR at matched count compares each pair's N highest-weight "
+        "correspondences of both, N the smaller count. Matches shared with off: the share of the variant's "
+        "(pixel, point) matches that the refinement-off run also has (100: the refinement changed nothing). "
+        "Inliers: correspondences within 5 cm under the GT pose; their image spread: RMS distance to their "
+        "centroid (PnP needs inliers spread over the image); distinct points: the share of different 3D "
+        "points. Commits: " + ", ".join(commits) + ".",
         "",
-        markdown_table(headers, rows),
-        "",
-        "Checkpoints: " + ", ".join(f"`{r['checkpoint']}` (seed {r['seed']}, {r['num_pairs']} pairs, "
-                                     f"{r['seconds']:.0f} s)" for r in records) + ".",
+        _main_table(records),
         "",
     ]
+    grids = [r for r in records if record_kind(r) == "grid"]
+    if grids:
+        text += ["## Start timestep x DDIM steps", "",
+                 "`python benchmarks/refinement_effect.py CKPT --grid`: `t=S` starts from the initial E noised to "
+                 "timestep S (SDEdit), `noise` from pure noise at T; N DDIM steps = N loop rounds, the pose "
+                 "re-solved between them.", ""]
+        for record in grids:
+            text += [_grid_table(record), ""]
+    text += ["Checkpoints: " + ", ".join(f"`{r['checkpoint']}` ({record_kind(r)}, seed {r['seed']}, "
+                                         f"{r['num_pairs']} pairs, {r['seconds']:.0f} s)" for r in records) + ".", ""]
     RESULTS.with_suffix(".md").write_text("\n".join(text))
 
 
@@ -314,7 +375,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("checkpoints", nargs="+", type=Path)
     parser.add_argument("--max-pairs", type=int, default=None, help="test pairs per checkpoint (default: all)")
     parser.add_argument("--ransac-iterations", type=int, default=50000, help="the protocol pose's RANSAC iterations")
-    parser.add_argument("--grid", action="store_true", help="also run the start timestep x step count grid")
+    parser.add_argument("--grid", action="store_true",
+                        help="run the start timestep x step count grid (with off) instead of off / on / the cue diagnostics")
     parser.add_argument("--starts", nargs="+", default=["100", "300", "600", "noise"],
                         help="grid start timesteps ('noise': pure noise at T)")
     parser.add_argument("--steps", nargs="+", type=int, default=[1, 2, 4, 8], help="grid step counts")
@@ -327,17 +389,19 @@ def main(argv: list[str] | None = None) -> int:
     for start in args.starts:
         if start != "noise" and not start.isdigit():
             parser.error(f"--starts {start!r}: expected a timestep or 'noise'")
-    variants = [Variant("off", {"loop": {"iterations": 0}}), Variant("on", {}), Variant("gt_cues", {}, "gt"),
-                Variant("no_cues", {}, "none")]
+    off = Variant("off", {"loop": {"iterations": 0}})
     if args.grid:
-        variants += grid_variants(args.starts, args.steps)
+        variants = [off, *grid_variants(args.starts, args.steps)]
+    else:
+        variants = [off, Variant("on", {}), Variant("gt_cues", {}, "gt"), Variant("no_cues", {}, "none")]
+    kind = "grid" if args.grid else "main"
     records: list[dict[str, Any]] = []
     for ckpt in args.checkpoints:
         if not ckpt.is_file():
             parser.error(f"{ckpt}: no such checkpoint")
-        record = measure(ckpt, variants, args.max_pairs, args.ransac_iterations, args.overrides)
+        record = {"kind": kind, **measure(ckpt, variants, args.max_pairs, args.ransac_iterations, args.overrides)}
         records = append_record(RESULTS.with_suffix(".json"), record,
-                                replaces=lambda r, path=str(ckpt): r.get("checkpoint") == path)
+                                replaces=lambda r, path=str(ckpt): r.get("checkpoint") == path and record_kind(r) == kind)
         print(f"{ckpt}: {record['num_pairs']} pairs, {len(variants)} variants in {record['seconds']:.0f} s")
     write_markdown(records)
     print(f"wrote {RESULTS.with_suffix('.md').relative_to(ROOT)}")
