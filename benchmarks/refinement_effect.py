@@ -165,8 +165,11 @@ def _pair_rows(model: RegistrationModule, batch: PairBatch, corr: Correspondence
 def measure(ckpt: Path, variants: list[Variant], max_pairs: int | None, ransac_iterations: int,
             data_overrides: list[str]) -> dict[str, Any]:
     """Runs every variant on the checkpoint's test pairs; per variant, per pair the metrics of the module
-    docstring."""
+    docstring. A checkpoint without refinement rounds runs ``off`` and ``on`` only (the same loop: a
+    reference for its correspondences' spread)."""
     base = load_model_from_checkpoint(ckpt)
+    if base.loop.iterations == 0:  # no refinement round: every variant would be ``off`` again
+        variants = [v for v in variants if v.name in ("off", "on")]
     built = {v.name: load_model_from_checkpoint(ckpt, model_override=v.override) if v.override else base
              for v in variants}
     cfg = OmegaConf.create(base.run_config)
