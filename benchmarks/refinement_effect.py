@@ -14,6 +14,8 @@ each variant of the same weights:
   they say what the denoiser reads): ``gt_cues``, the cues of the GT pose instead of the round's estimated
   pose (what the conditioning could carry with a right pose), and ``no_cues``, every cue zeroed (the state of
   no pose; a denoiser that ignores its cues gives ``on``'s numbers here);
+- with ``--mutual``, ``off_mutual`` and ``on_mutual``: both with the mutual check in extraction (a point is
+  kept for its surest pixel only, per patch pair), against ``off``;
 - with ``--grid`` instead (and ``off``), one variant per start (``t=S``: the initial E noised to timestep S, SDEdit-style;
   ``noise``: pure noise at T) and step count N (N loop rounds, one DDIM step each).
 
@@ -169,7 +171,7 @@ def measure(ckpt: Path, variants: list[Variant], max_pairs: int | None, ransac_i
     reference for its correspondences' spread)."""
     base = load_model_from_checkpoint(ckpt)
     if base.loop.iterations == 0:  # no refinement round: every variant would be ``off`` again
-        variants = [v for v in variants if v.name in ("off", "on")]
+        variants = [v for v in variants if v.name in ("off", "on", "off_mutual")]
     built = {v.name: load_model_from_checkpoint(ckpt, model_override=v.override) if v.override else base
              for v in variants}
     cfg = OmegaConf.create(base.run_config)
@@ -350,7 +352,8 @@ def write_markdown(records: list[dict[str, Any]]) -> None:
         "cell: the mean with the refinement off (`loop.iterations=0`) -> with the variant, and the paired "
         "difference with its 95 % bootstrap interval over pairs and seeds. `on` is the loop as trained; "
         "`gt_cues` / `no_cues` (diagnostics, not results): one refinement round with the cues of the GT "
-        "pose / with every cue zeroed. IR at matched count compares each pair's N highest-weight "
+        "pose / with every cue zeroed. `off_mutual` / `on_mutual`: with the mutual check in extraction (each "
+        "point kept for its surest pixel, per patch pair). IR at matched count compares each pair's N highest-weight "
         "correspondences of both, N the smaller count. Matches shared with off: the share of the variant's "
         "(pixel, point) matches that the refinement-off run also has (100: the refinement changed nothing). "
         "Inliers: correspondences within 5 cm under the GT pose; their image spread: RMS distance to their "
@@ -380,6 +383,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--ransac-iterations", type=int, default=50000, help="the protocol pose's RANSAC iterations")
     parser.add_argument("--grid", action="store_true",
                         help="run the start timestep x step count grid (with off) instead of off / on / the cue diagnostics")
+    parser.add_argument("--mutual", action="store_true",
+                        help="also off and on with the mutual check in extraction (each point kept once per patch pair)")
     parser.add_argument("--starts", nargs="+", default=["100", "300", "600", "noise"],
                         help="grid start timesteps ('noise': pure noise at T)")
     parser.add_argument("--steps", nargs="+", type=int, default=[1, 2, 4, 8], help="grid step counts")
@@ -397,6 +402,9 @@ def main(argv: list[str] | None = None) -> int:
         variants = [off, *grid_variants(args.starts, args.steps)]
     else:
         variants = [off, Variant("on", {}), Variant("gt_cues", {}, "gt"), Variant("no_cues", {}, "none")]
+        if args.mutual:
+            mutual = {"extraction": {"mutual": True}}
+            variants += [Variant("off_mutual", {"loop": {"iterations": 0}, **mutual}), Variant("on_mutual", mutual)]
     kind = "grid" if args.grid else "main"
     records: list[dict[str, Any]] = []
     for ckpt in args.checkpoints:
