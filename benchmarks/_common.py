@@ -4,6 +4,10 @@
 
 Scripts in this folder put the folder on ``sys.path`` and import this file by name (it is not part of the
 ``dmm_align`` package).
+
+Every script that writes records calls :func:`require_committed_code` first, so that a record always names
+the commit of the code that made it: on uncommitted changes it stops before any work, unless the user passes
+``--allow-dirty`` and sends the records elsewhere (:func:`add_allow_dirty` adds the flag).
 """
 
 from __future__ import annotations
@@ -13,12 +17,14 @@ import os
 import platform
 import subprocess
 import tempfile
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, Callable
 
 __all__ = [
-    "machine_info", "git_commit", "write_json", "append_record", "markdown_table", "model_for_training",
-    "training_run_dir",
+    "machine_info", "git_commit", "is_committed", "is_record_path", "modified_files",
+    "require_committed_code", "add_allow_dirty", "write_json", "append_record", "markdown_table",
+    "model_for_training", "training_run_dir",
 ]
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -49,13 +55,36 @@ def machine_info() -> str:
     return f"{_cpu_model()}, {os.cpu_count()} cores, torch {torch.__version__}, {threads} torch threads"
 
 
-RECORD_PATHS = ("benchmarks/results", "benchmarks/README.md")
+# What the scripts write, relative to the repository root: changes there are records, not code. README.md is
+# one because scripts/register_testset.py writes its register-results block (the rest of it is prose).
+RECORD_PATHS = ("benchmarks/results", "benchmarks/README.md", "README.md")
+RESULTS = ROOT / "benchmarks" / "results"
+RUNS = ROOT / "benchmarks" / "runs"
 
 
-def training_run_dir(dataset: str, budget: str, preset: str, seed: int) -> Path:
+def training_run_dir(dataset: str, budget: str, preset: str, seed: int, runs: Path = RUNS) -> Path:
     """The folder of one ``benchmarks/train_matchers.py`` run and its checkpoints:
-    ``benchmarks/runs/<dataset>/<budget>/<preset>-s<seed>``."""
-    return ROOT / "benchmarks" / "runs" / dataset / budget / f"{preset}-s{seed}"
+    ``<runs>/<dataset>/<budget>/<preset>-s<seed>``, ``runs`` by default ``benchmarks/runs``."""
+    return runs / dataset / budget / f"{preset}-s{seed}"
+
+
+def _git(root: Path, *args: str) -> str:
+    """``git <args>`` in ``root``; its stdout, unstripped (a ``git status --porcelain`` line may start with
+    a space)."""
+    result = subprocess.run(["git", *args], cwd=root, capture_output=True, text=True, check=True, timeout=30)
+    return result.stdout
+
+
+def modified_files(root: Path = ROOT) -> list[str]:
+    """``git status --porcelain --untracked-files=no`` lines of the tracked files with uncommitted changes
+    (staged or not), the records (``RECORD_PATHS``) left out, e.g. ``[" M dmm_align/models/module.py"]``.
+
+    Raises:
+        OSError, subprocess.SubprocessError: git is missing or ``root`` is not in a checkout.
+    """
+    excluded = [f":(exclude){path}" for path in RECORD_PATHS]
+    status = _git(root, "status", "--porcelain", "--untracked-files=no", "--", ".", *excluded)
+    return [line for line in status.splitlines() if line.strip()]
 
 
 def git_commit(root: Path = ROOT) -> str:
@@ -64,19 +93,73 @@ def git_commit(root: Path = ROOT) -> str:
     Untracked files and the benchmark records (``RECORD_PATHS``: results the scripts write while a sweep
     runs, between its runs) do not count. Returns ``unknown`` outside a git checkout.
     """
-
-    def git(*args: str) -> str:
-        return subprocess.run(
-            ["git", *args], cwd=root, capture_output=True, text=True, check=True, timeout=30
-        ).stdout.strip()
-
     try:
-        commit = git("rev-parse", "--short", "HEAD")
-        excluded = [f":(exclude){path}" for path in RECORD_PATHS]
-        dirty = bool(git("status", "--porcelain", "--untracked-files=no", "--", ".", *excluded))
+        commit = _git(root, "rev-parse", "--short", "HEAD").strip()
+        dirty = bool(modified_files(root))
     except (OSError, subprocess.SubprocessError):
         return "unknown"
     return f"{commit}-dirty" if dirty else commit
+
+
+def is_committed(commit: str) -> bool:
+    """Whether a :func:`git_commit` names committed code: neither ``-dirty`` nor ``unknown``."""
+    return commit != "unknown" and not commit.endswith("-dirty")
+
+
+def is_record_path(path: Path, root: Path = ROOT) -> bool:
+    """Whether writing ``path`` would change the committed records (a path under ``RECORD_PATHS``)."""
+    path = Path(path).resolve()
+    return any(path == (root / record).resolve() or (root / record).resolve() in path.parents
+               for record in RECORD_PATHS)
+
+
+def require_committed_code(allow_dirty: bool, writes: Sequence[Path] = (), redirect: str = "--out DIR",
+                           root: Path = ROOT) -> str:
+    """The commit of the code about to run (:func:`git_commit`); stops the script before any work when its
+    records could not name that code.
+
+    Without ``allow_dirty``, uncommitted changes to tracked files outside ``RECORD_PATHS`` (or no git
+    checkout at all) end the script with a message listing the modified files. With it the script runs on
+    them, but its records must stay out of the committed ones: every path of ``writes`` (what the script
+    is about to write) must then lie outside ``RECORD_PATHS``, and ``redirect`` names the option that moves
+    them. Checked at the start because a benchmark can run for hours: refusing its record at the end would
+    waste them.
+
+    Raises:
+        SystemExit: the code is not committed and ``allow_dirty`` is false, or it is allowed and a path of
+            ``writes`` is a record path.
+    """
+    commit = git_commit(root)
+    if is_committed(commit):
+        return commit
+    if not allow_dirty:
+        if commit == "unknown":
+            raise SystemExit(f"error: {root} is not a git checkout (or git failed), so the records could not "
+                             "name the code that made them; run from a checkout, or pass --allow-dirty (the "
+                             f"records then go outside benchmarks/results: {redirect})")
+        changes = "\n".join(f"  {line}" for line in modified_files(root))
+        raise SystemExit(
+            "error: the code has uncommitted changes, so the records could not name the code that made "
+            f"them:\n{changes}\ncommit them first (changes under {', '.join(RECORD_PATHS)} do not count), or "
+            f"pass --allow-dirty to run anyway, the records written outside benchmarks/results ({redirect})"
+        )
+    inside = [str(path) for path in writes if is_record_path(path, root)]
+    if inside:
+        raise SystemExit(f"error: --allow-dirty: the records of code that is not committed ({commit}) must "
+                         f"not go into the committed ones, but this run would write {', '.join(inside)}; "
+                         f"send them elsewhere with {redirect}")
+    return commit
+
+
+def add_allow_dirty(parser: Any, redirect: str = "--out DIR") -> None:
+    """Adds ``--allow-dirty``, the flag :func:`require_committed_code` reads, to an ``argparse`` parser;
+    ``redirect`` is the option that sends the script's records elsewhere, named in the help."""
+    parser.add_argument(
+        "--allow-dirty", action="store_true",
+        help="run although tracked code has uncommitted changes (refused at the start otherwise); the "
+             f"records must then go outside benchmarks/results ({redirect}), because every record there "
+             "names the commit of the code that made it",
+    )
 
 
 def write_json(path: str | Path, payload: Any) -> None:

@@ -60,7 +60,9 @@ import cv2  # noqa: E402
 import torch  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import ROOT, git_commit, machine_info, markdown_table, write_json  # noqa: E402
+from _common import (  # noqa: E402
+    RESULTS, add_allow_dirty, machine_info, markdown_table, require_committed_code, write_json,
+)
 
 from dmm_align.geometry import (  # noqa: E402
     apply_transform,
@@ -297,8 +299,10 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--top", type=int, default=200, help="matches handed to the RANSAC initializer")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=1)
-    parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results")
+    parser.add_argument("--out", type=Path, default=RESULTS, help="folder of dpnp.json and dpnp.md")
+    add_allow_dirty(parser)
     args = parser.parse_args(argv)
+    commit = require_committed_code(args.allow_dirty, [args.out])
 
     torch.set_num_threads(args.threads)
     cv2.setNumThreads(args.threads)
@@ -321,7 +325,7 @@ def main(argv: list[str] | None = None) -> None:
     payload = {
         "benchmark": "dpnp",
         "command": "python benchmarks/dpnp.py " + " ".join(sys.argv[1:] if argv is None else argv),
-        "git_commit": git_commit(),
+        "git_commit": commit,
         "machine": machine_info(),
         "threads": torch.get_num_threads(),
         "omp_num_threads": os.environ.get("OMP_NUM_THREADS"),

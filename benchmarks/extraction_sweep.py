@@ -25,7 +25,9 @@ from hydra.utils import instantiate
 from omegaconf import OmegaConf
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import ROOT, append_record, git_commit, machine_info, markdown_table  # noqa: E402
+from _common import (  # noqa: E402
+    RESULTS, ROOT, add_allow_dirty, append_record, machine_info, markdown_table, require_committed_code,
+)
 
 from dmm_align.metrics.registration import THRESHOLD_PRESETS, correspondence_residuals  # noqa: E402
 from dmm_align.models.matching.extraction import BestPerRow  # noqa: E402
@@ -160,8 +162,10 @@ def main() -> int:
     parser.add_argument("--no-dustbin-veto", action="store_true", help="extraction keeps rows a dustbin claims")
     parser.add_argument("--max-pairs", type=int, default=None, help="test pairs (default: the checkpoint's)")
     parser.add_argument("--threads", type=int, default=2)
-    parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results")
+    parser.add_argument("--out", type=Path, default=RESULTS, help="folder of extraction_sweep.{json,md}")
+    add_allow_dirty(parser)
     args = parser.parse_args()
+    commit = require_committed_code(args.allow_dirty, [args.out])
     if not args.checkpoint.is_file():
         parser.error(f"{args.checkpoint}: checkpoint not found")
     try:
@@ -179,7 +183,7 @@ def main() -> int:
         checkpoint = str(args.checkpoint)
     record = {
         "checkpoint": checkpoint, "command": "python benchmarks/extraction_sweep.py " + " ".join(sys.argv[1:]),
-        "machine": machine_info(), "git_commit": git_commit(), "dustbin_veto": not args.no_dustbin_veto,
+        "machine": machine_info(), "git_commit": commit, "dustbin_veto": not args.no_dustbin_veto,
         "wall_s": time.perf_counter() - started, "rows": rows,
     }
     args.out.mkdir(parents=True, exist_ok=True)

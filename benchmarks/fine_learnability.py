@@ -32,10 +32,11 @@ from pathlib import Path
 from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import append_record, git_commit, machine_info, markdown_table, model_for_training  # noqa: E402
+from _common import (  # noqa: E402
+    RESULTS, add_allow_dirty, append_record, machine_info, markdown_table, model_for_training,
+    require_committed_code,
+)
 
-ROOT = Path(__file__).resolve().parents[1]
-RESULTS = ROOT / "benchmarks" / "results"
 INLIER_M = 0.05
 
 
@@ -74,7 +75,7 @@ def _mean(values: list[float]) -> float | None:
     return statistics.fmean(values) if values else None
 
 
-def run(args: argparse.Namespace) -> dict[str, Any]:
+def run(args: argparse.Namespace, commit: str) -> dict[str, Any]:
     import torch
     from hydra.utils import instantiate
 
@@ -126,7 +127,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "dataset": args.dataset, "preset": args.preset, "budget": args.budget, "seed": args.seed,
         "overfit": args.overfit, "steps": args.steps, "loss_weights": dict(cfg.model.loss_weights),
         "lr": float(cfg.model.optimizer.lr), "overrides": list(args.overrides),
-        "machine": machine_info(), "git_commit": git_commit(), "curve": curve,
+        "machine": machine_info(), "git_commit": commit, "curve": curve,
     }
 
 
@@ -176,11 +177,13 @@ def main() -> int:
     parser.add_argument("--loss-weights", nargs="*", default=[], metavar="TERM=LAMBDA",
                         help="override loss weights, e.g. coarse=0 fine=0 fine_desc=1")
     parser.add_argument("--out", type=Path, default=RESULTS, help="folder of the JSON and Markdown results")
+    add_allow_dirty(parser)
     parser.add_argument("overrides", nargs="*", help="extra Hydra overrides")
     args = parser.parse_args()
     if args.steps < 1 or args.every < 1:
         parser.error("--steps and --every must be >= 1")
-    record = run(args)
+    commit = require_committed_code(args.allow_dirty, [args.out])
+    record = run(args, commit)
     path = args.out / "fine_learnability.json"
     records = append_record(path, record)
     write_markdown(records, args.out / "fine_learnability.md")

@@ -14,8 +14,8 @@ stages (encode, coarse, fine, the loop); then, on the final round:
   settings) - for a checkpoint without a differentiable hinge the last shows what DPnP as a solver gives
   without training through it.
 
-Appends one record per checkpoint to ``benchmarks/results/hinge_diagnostics.json`` (replacing one of the same
-checkpoint path) and rewrites ``hinge_diagnostics.md``.
+Appends one record per checkpoint to ``<out>/hinge_diagnostics.json`` (``--out``, default
+``benchmarks/results``; replacing one of the same checkpoint path) and rewrites ``hinge_diagnostics.md``.
 """
 
 from __future__ import annotations
@@ -32,7 +32,9 @@ from hydra.utils import instantiate
 from omegaconf import OmegaConf
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import ROOT, append_record, git_commit, machine_info, markdown_table  # noqa: E402
+from _common import (  # noqa: E402
+    RESULTS, add_allow_dirty, append_record, machine_info, markdown_table, require_committed_code,
+)
 
 from dmm_align.geometry.dpnp import initial_pose_ransac, reprojection_residuals  # noqa: E402
 from dmm_align.metrics.registration import THRESHOLD_PRESETS, evaluate_pair  # noqa: E402
@@ -41,7 +43,7 @@ from dmm_align.models.hinge import DPnPHinge, pad_by_sample  # noqa: E402
 from dmm_align.tasks import load_model_from_checkpoint  # noqa: E402
 from dmm_align.types import Correspondences, PairBatch, PoseEstimate  # noqa: E402
 
-RESULTS = ROOT / "benchmarks" / "results" / "hinge_diagnostics"
+NAME = "hinge_diagnostics"  # of the record file and its table in --out
 POSES = ("ransac", "dpnp", "dpnp_init", "dpnp_plain")
 
 
@@ -95,7 +97,7 @@ def _dpnp_init(plain: DPnPHinge, batch: PairBatch, corr: Correspondences, log_si
     return PoseEstimate(transform, success, "dpnp_init")
 
 
-def diagnose(ckpt: Path, max_pairs: int | None, ransac_iterations: int) -> dict[str, Any]:
+def diagnose(ckpt: Path, max_pairs: int | None, ransac_iterations: int, commit: str) -> dict[str, Any]:
     model = load_model_from_checkpoint(ckpt).eval()
     cfg = OmegaConf.create(model.run_config)
     if max_pairs is not None:
@@ -133,7 +135,7 @@ def diagnose(ckpt: Path, max_pairs: int | None, ransac_iterations: int) -> dict[
             for b in range(batch.batch_size):
                 pairs.append(_pair(batch, b, extracted, corrected, poses, thresholds, pixel_threshold))
     return _summary(ckpt, model, pairs, scores, labels, moved_3d, moved_2d, time.perf_counter() - started,
-                    ransac_iterations)
+                    ransac_iterations, commit)
 
 
 def _pair(batch: PairBatch, b: int, extracted: Correspondences, corrected: Correspondences,
@@ -164,7 +166,8 @@ def _median(values: list[float]) -> float | None:
 
 
 def _summary(ckpt: Path, model: Any, pairs: list[dict[str, Any]], scores: list[torch.Tensor], labels: list[torch.Tensor],
-             moved_3d: list[torch.Tensor], moved_2d: list[torch.Tensor], seconds: float, ransac_iterations: int) -> dict[str, Any]:
+             moved_3d: list[torch.Tensor], moved_2d: list[torch.Tensor], seconds: float,
+             ransac_iterations: int, commit: str) -> dict[str, Any]:
     count = len(pairs)
     poses = {}
     for name in POSES:
@@ -194,7 +197,7 @@ def _summary(ckpt: Path, model: Any, pairs: list[dict[str, Any]], scores: list[t
         "poses": poses,
         "ransac_iterations": ransac_iterations,
         "seconds": seconds,
-        "git_commit": git_commit(),
+        "git_commit": commit,
         "machine": machine_info(),
         "command": "python benchmarks/hinge_diagnostics.py " + str(ckpt),
         "pairs": pairs,
@@ -209,7 +212,7 @@ def _num(value: float | None, digits: int = 2) -> str:
     return "-" if value is None else f"{value:.{digits}f}"
 
 
-def write_markdown(records: list[dict[str, Any]]) -> None:
+def write_markdown(records: list[dict[str, Any]], path: Path) -> None:
     headers = ["checkpoint", "preset", "seed", "pairs", "IR extracted / hinge (%)", "< 8 px extracted / hinge (%)",
                "offset cm / px", "sigma AUROC"] + [f"RR {p} (%)" for p in POSES] + ["median RRE ransac / dpnp (deg)"]
     rows = []
@@ -234,7 +237,7 @@ def write_markdown(records: list[dict[str, Any]]) -> None:
         markdown_table(headers, rows),
         "",
     ]
-    RESULTS.with_suffix(".md").write_text("\n".join(text))
+    path.write_text("\n".join(text))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -242,17 +245,21 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("checkpoints", nargs="+", type=Path)
     parser.add_argument("--max-pairs", type=int, default=None, help="test pairs per checkpoint (default: all)")
     parser.add_argument("--ransac-iterations", type=int, default=50000, help="the protocol pose's RANSAC iterations")
+    parser.add_argument("--out", type=Path, default=RESULTS, help=f"folder of {NAME}.{{json,md}}")
+    add_allow_dirty(parser)
     args = parser.parse_args(argv)
-    records: list[dict[str, Any]] = []
-    for ckpt in args.checkpoints:
+    for ckpt in args.checkpoints:  # every one before the first is diagnosed: a typo must not cost a run
         if not ckpt.is_file():
             parser.error(f"{ckpt}: no such checkpoint")
-        record = diagnose(ckpt, args.max_pairs, args.ransac_iterations)
-        records = append_record(RESULTS.with_suffix(".json"), record,
+    commit = require_committed_code(args.allow_dirty, [args.out])
+    records: list[dict[str, Any]] = []
+    for ckpt in args.checkpoints:
+        record = diagnose(ckpt, args.max_pairs, args.ransac_iterations, commit)
+        records = append_record(args.out / f"{NAME}.json", record,
                                 replaces=lambda r, path=str(ckpt): r.get("checkpoint") == path)
         print(f"{ckpt}: {record['num_pairs']} pairs in {record['seconds']:.0f} s")
-    write_markdown(records)
-    print(f"wrote {RESULTS.with_suffix('.md').relative_to(ROOT)}")
+    write_markdown(records, args.out / f"{NAME}.md")
+    print(f"wrote {args.out / NAME}.md")
     return 0
 
 

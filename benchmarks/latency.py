@@ -64,10 +64,12 @@ from typing import Any
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import git_commit, machine_info, markdown_table, write_json  # noqa: E402
+from _common import (  # noqa: E402
+    RESULTS, add_allow_dirty, machine_info, markdown_table, require_committed_code, write_json,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
-DEFAULT_OUT = ROOT / "benchmarks" / "results"
+DEFAULT_OUT = RESULTS
 ORIGINAL_HW = (480, 640)
 FOCAL, CX, CY = 585.0, 320.0, 240.0
 ROOM_POINTS = 10_000
@@ -992,6 +994,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                         help="their inlier ratios; the first is in the total (default 0.5 0.1)")
     parser.add_argument("--no-formulations", action="store_true",
                         help="skip the per-scale formulation comparison")
+    add_allow_dirty(parser)
     parser.add_argument("--worker", help=argparse.SUPPRESS)
     parser.add_argument("--result-file", type=Path, help=argparse.SUPPRESS)
     return parser.parse_args(argv)
@@ -1000,6 +1003,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 def main(argv: list[str] | None = None) -> None:
     argv = list(sys.argv[1:] if argv is None else argv)
     args = parse_args(argv)
+    # the workers run on the parent's checkout and write only their --result-file: the parent checks for both
+    commit = None if args.worker else require_committed_code(args.allow_dirty, [args.out])
     import torch
 
     torch.set_num_threads(args.threads)
@@ -1027,7 +1032,7 @@ def main(argv: list[str] | None = None) -> None:
         "benchmark": "latency",
         "command": shlex.join(["python", "benchmarks/latency.py", *argv]),
         "machine": machine_info(),
-        "git_commit": git_commit(),
+        "git_commit": commit,
         "date": datetime.now(timezone.utc).isoformat(timespec="seconds"),
         "threads": args.threads,
         "weights": "random init (seed 0), eval mode, torch.no_grad: latency only",

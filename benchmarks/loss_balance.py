@@ -25,11 +25,10 @@ from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import (  # noqa: E402
-    append_record, git_commit, machine_info, markdown_table, model_for_training, training_run_dir,
+    RESULTS, add_allow_dirty, append_record, machine_info, markdown_table, model_for_training,
+    require_committed_code, training_run_dir,
 )
 
-ROOT = Path(__file__).resolve().parents[1]
-RESULTS = ROOT / "benchmarks" / "results"
 PRESETS = ["matr_baseline", "strict_ds", "partial_ds", "partial_ds_dustbin", "chance"]
 
 
@@ -112,12 +111,14 @@ def main() -> int:
     parser.add_argument("--presets", nargs="+", default=PRESETS)
     parser.add_argument("--batches", type=int, default=3)
     parser.add_argument("--threads", type=int, default=1)
-    parser.add_argument("--out", type=Path, default=RESULTS)
+    parser.add_argument("--out", type=Path, default=RESULTS, help="folder of loss_balance.{json,md}")
     parser.add_argument("--trained-seed", type=int, default=None,
                         help="measure each preset's trained checkpoint of this seed instead of a fresh model")
+    add_allow_dirty(parser)
     args = parser.parse_args()
     if args.batches < 1:
         parser.error("--batches must be >= 1")
+    commit = require_committed_code(args.allow_dirty, [args.out])
     import torch
 
     torch.set_num_threads(args.threads)
@@ -129,7 +130,7 @@ def main() -> int:
         print(preset, json.dumps({k: round(v, 4) for k, v in norms[preset].items()}), flush=True)
     record = {
         "dataset": args.dataset, "budget": args.budget, "batches": args.batches, "norms": norms,
-        "machine": machine_info(), "git_commit": git_commit(),
+        "machine": machine_info(), "git_commit": commit,
     }
     if args.trained_seed is not None:
         record["trained_seed"] = args.trained_seed

@@ -23,10 +23,10 @@ from pathlib import Path
 from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import append_record, git_commit, markdown_table  # noqa: E402
+from _common import (  # noqa: E402
+    RESULTS, ROOT, add_allow_dirty, append_record, markdown_table, require_committed_code,
+)
 
-ROOT = Path(__file__).resolve().parents[1]
-RESULTS = ROOT / "benchmarks" / "results"
 TERMS = ("coarse", "fine")
 
 
@@ -110,10 +110,12 @@ def main() -> int:
     parser.add_argument("--window", type=int, default=100, help="steps per window mean")
     parser.add_argument("--runs", nargs="+", action="extend", type=Path, default=[],
                         help="more run folders, e.g. archived runs")
-    parser.add_argument("--out", type=Path, default=RESULTS)
+    parser.add_argument("--out", type=Path, default=RESULTS, help="folder of loss_jumps.{json,md}")
+    add_allow_dirty(parser)
     args = parser.parse_args()
     if args.window < 1:
         parser.error("--window must be >= 1")
+    commit = require_committed_code(args.allow_dirty, [args.out])
     budget_dir = ROOT / "benchmarks" / "runs" / args.dataset / args.budget
     run_dirs = sorted(p for p in budget_dir.glob("*") if (p / "csv").is_dir()) if budget_dir.is_dir() else []
     run_dirs += [p if p.is_absolute() else ROOT / p for p in args.runs]
@@ -124,7 +126,7 @@ def main() -> int:
         print(name, ", ".join(f"{t} {r['rise']:.3f} at {r['at_step']}" for t, r in rises.items()), flush=True)
     record = {
         "dataset": args.dataset, "budget": args.budget, "window": args.window, "runs": runs,
-        "extra_runs": [str(p) for p in args.runs], "git_commit": git_commit(),
+        "extra_runs": [str(p) for p in args.runs], "git_commit": commit,
     }
     key = (args.dataset, args.budget)
     path = args.out / "loss_jumps.json"

@@ -31,7 +31,9 @@ from hydra.utils import instantiate
 from omegaconf import OmegaConf
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import ROOT, append_record, git_commit, machine_info, markdown_table  # noqa: E402
+from _common import (  # noqa: E402
+    RESULTS, add_allow_dirty, append_record, machine_info, markdown_table, require_committed_code,
+)
 
 from dmm_align.geometry import apply_transform, project  # noqa: E402
 from dmm_align.models.matching.coarse import CoarseMatches, CoarseMatching  # noqa: E402
@@ -157,8 +159,10 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--train-batches", type=int, default=16, help="training batches for the GT comparison")
     parser.add_argument("--max-pairs", type=int, default=None, help="cap on the test pairs (default: all)")
     parser.add_argument("--threads", type=int, default=None, help="torch threads")
-    parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results", help="folder of the records")
+    parser.add_argument("--out", type=Path, default=RESULTS, help="folder of the records")
+    add_allow_dirty(parser)
     args = parser.parse_args(argv)
+    commit = require_committed_code(args.allow_dirty, [args.out])
     if args.threads:
         torch.set_num_threads(args.threads)
     start = time.perf_counter()
@@ -172,7 +176,7 @@ def main(argv: list[str] | None = None) -> None:
     record = {
         "checkpoint": str(args.checkpoint),
         "data": cfg.data.name,
-        "commit": git_commit(),
+        "commit": commit,
         "machine": machine_info(),
         "command": "python benchmarks/pir_definitions.py " + " ".join(sys.argv[1:] if argv is None else argv),
         "test": test_pir(model, datamodule),

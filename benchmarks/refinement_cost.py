@@ -8,8 +8,8 @@ round, ``model.loop.iterations``) and each number of candidates per pixel (``mod
 From the model's profiler ranges: ``matching`` = coarse + fine, ``loop`` = every round's refine + extract +
 hinge + geometry (round 0's extract and hinge included: a refinement round's pose is the hinge's), and
 ``refine`` alone. The issue's target: at the default step count the refinement with its poses adds at most
-30 % to the matching, and grows linearly with pixels x k. Writes ``benchmarks/results/refinement_cost.{json,md}``
-(median over ``--repeats`` after one warm-up).
+30 % to the matching, and grows linearly with pixels x k. Writes ``<out>/refinement_cost.{json,md}``
+(``--out``, default ``benchmarks/results``; median over ``--repeats`` after one warm-up).
 """
 
 from __future__ import annotations
@@ -23,13 +23,15 @@ from typing import Any
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import ROOT, git_commit, machine_info, markdown_table, write_json  # noqa: E402
+from _common import (  # noqa: E402
+    RESULTS, add_allow_dirty, machine_info, markdown_table, require_committed_code, write_json,
+)
 from latency import make_batch, profiled_step  # noqa: E402
 
 from dmm_align.config import compose  # noqa: E402
 from dmm_align.tasks import build_model  # noqa: E402
 
-OUT = ROOT / "benchmarks" / "results" / "refinement_cost"
+NAME = "refinement_cost"  # of the record file and its table in --out
 LOOP_RANGES = ("dmm.refine", "dmm.extract", "dmm.hinge", "dmm.geometry")
 
 
@@ -91,7 +93,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--points", type=int, default=30000, help="points in the synthetic cloud")
     parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
+    parser.add_argument("--out", type=Path, default=RESULTS, help=f"folder of {NAME}.{{json,md}}")
+    add_allow_dirty(parser)
     args = parser.parse_args(argv)
+    commit = require_committed_code(args.allow_dirty, [args.out])
     if args.threads:
         torch.set_num_threads(args.threads)
     settings = [(s, 4) for s in args.steps] + [(args.steps[0], k) for k in args.candidates if k != 4]
@@ -100,12 +105,12 @@ def main(argv: list[str] | None = None) -> int:
         rows.append(measure(args.scale, steps, k, args.repeats, args.points))
         print(f"steps {steps}, k {k}: loop {rows[-1]['loop_ms']:.0f} ms vs matching {rows[-1]['matching_ms']:.0f} ms")
     result = {
-        "scale": args.scale, "repeats": args.repeats, "machine": machine_info(), "git_commit": git_commit(),
+        "scale": args.scale, "repeats": args.repeats, "machine": machine_info(), "git_commit": commit,
         "command": "python benchmarks/refinement_cost.py " + " ".join(sys.argv[1:] if argv is None else argv),
         "rows": rows,
     }
-    write_json(OUT.with_suffix(".json"), result)
-    OUT.with_suffix(".md").write_text(markdown(result))
+    write_json(args.out / f"{NAME}.json", result)
+    (args.out / f"{NAME}.md").write_text(markdown(result))
     print(markdown(result))
     return 0
 

@@ -35,7 +35,10 @@ from torch.profiler import ProfilerActivity, profile, record_function
 from torch.utils.flop_counter import FlopCounterMode
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import ROOT, append_record, git_commit, machine_info, markdown_table, model_for_training  # noqa: E402
+from _common import (  # noqa: E402
+    RESULTS, add_allow_dirty, append_record, machine_info, markdown_table, model_for_training,
+    require_committed_code,
+)
 
 from dmm_align.config import compose  # noqa: E402
 from dmm_align.profiling import STAGE_PREFIX  # noqa: E402
@@ -176,14 +179,17 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--warmup", type=int, default=3)
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results")
+    parser.add_argument("--out", type=Path, default=RESULTS, help="folder of step_profile.{json,md}")
+    add_allow_dirty(parser)
     args = parser.parse_args(argv)
+    commit = require_committed_code(args.allow_dirty, [args.out])
     torch.set_num_threads(args.threads)
     command = "python benchmarks/step_profile.py " + " ".join(sys.argv[1:] if argv is None else argv)
     records = []
     rate = matmul_rate(args.threads)
     for preset in args.presets:
-        record = {**profile_preset(preset, args, rate), "commit": git_commit(), "machine": machine_info(), "command": command}
+        record = {**profile_preset(preset, args, rate), "commit": commit, "machine": machine_info(),
+                  "command": command}
         records = append_record(args.out / "step_profile.json", record,
                                 replaces=lambda r: r["preset"] == preset and r["commit"] == record["commit"])
         print(f"{preset}: step {record['step_ms']:.0f} ms")

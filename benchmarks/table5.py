@@ -17,7 +17,7 @@ they are not the paper's rows, whose numbers (7-Scenes, the full model's other a
 reference. With ``--evals DIR`` (folders ``<preset>-s<seed>`` with ``pairs.jsonl``: ``dmm-align eval
 ckpt_path=<the run's last.ckpt> seed=<its seed> data.max_pairs.test=null``), each hinge row also gets its
 difference to the row without a hinge with a 95 % paired bootstrap interval over pairs and seeds
-(``benchmarks/compare.py``). Writes ``benchmarks/results/table5.{json,md}``.
+(``benchmarks/compare.py``). Writes ``<out>/table5.{json,md}`` (``--out``, default ``benchmarks/results``).
 """
 
 from __future__ import annotations
@@ -30,11 +30,11 @@ from pathlib import Path
 from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import ROOT, markdown_table, write_json  # noqa: E402
+from _common import RESULTS, add_allow_dirty, markdown_table, require_committed_code, write_json  # noqa: E402
 from compare import compare, load_run  # noqa: E402
 
-RECORDS = ROOT / "benchmarks" / "results" / "train_records.json"
-OUT = ROOT / "benchmarks" / "results" / "table5"
+RECORDS = RESULTS / "train_records.json"
+NAME = "table5"  # of the table's files in --out
 
 ROWS = (
     ("Without hinge", "partial_ds_dustbin", {"IR": 53.2, "FMR": 92.1, "RR": 83.8}),
@@ -155,15 +155,18 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--records", type=Path, default=RECORDS, help="the training records (JSON list)")
     parser.add_argument("--evals", type=Path, default=None,
                         help="folder of <preset>-s<seed> evaluations with pairs.jsonl (adds the intervals)")
+    parser.add_argument("--out", type=Path, default=RESULTS, help=f"folder of {NAME}.{{json,md}}")
+    add_allow_dirty(parser)
     args = parser.parse_args(argv)
+    require_committed_code(args.allow_dirty, [args.out])  # the table is a record of this script's code too
     if not args.records.is_file():
         parser.error(f"{args.records}: no training records")
     records = json.loads(args.records.read_text())
     result = table(records, args.dataset, args.budget)
     if args.evals is not None:
         add_intervals(result, args.evals)
-    write_json(OUT.with_suffix(".json"), result)
-    OUT.with_suffix(".md").write_text(markdown(result))
+    write_json(args.out / f"{NAME}.json", result)
+    (args.out / f"{NAME}.md").write_text(markdown(result))
     print(markdown(result))
     return 0
 

@@ -13,6 +13,12 @@ retrains and replaces it), and the tables in benchmarks/README.md are regenerate
 
 A run killed before it was recorded resumes from its last checkpoint when the script runs again; its
 ``wall_s`` sums its attempts, each killed one up to that checkpoint (``attempts.json`` in the run folder).
+
+The code must be committed: the script refuses at the start otherwise, and skips a run whose code has
+changed since (each run is a new process on the checkout as it is then). ``--allow-dirty --out DIR`` runs
+on uncommitted code with the records, the tables and the run folders under DIR instead
+(``DIR/train_records.json``, ``DIR/README.md``, ``DIR/runs/``), so that a later run on committed code
+neither reads its records nor resumes its runs.
 """
 
 from __future__ import annotations
@@ -33,17 +39,42 @@ from pathlib import Path
 from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import git_commit, machine_info, markdown_table, training_run_dir, write_json  # noqa: E402
+from _common import (  # noqa: E402
+    RESULTS, RUNS, add_allow_dirty, git_commit, is_committed, is_record_path, machine_info, markdown_table,
+    require_committed_code, training_run_dir, write_json,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
-RECORDS = ROOT / "benchmarks" / "results" / "train_records.json"
+# where the records, the tables and the run folders go; main() moves all three under --out
+RECORDS = RESULTS / "train_records.json"
 README = ROOT / "benchmarks" / "README.md"
+RUNS_ROOT = RUNS
 PRESETS = ["matr_baseline", "strict_ds", "partial_ds", "partial_ds_dustbin", "chance"]
 METRICS = ("IR", "FMR", "RR", "PIR")
 # what a record keeps of each further pose (metrics.json's extra_poses): the pose-dependent metrics
 EXTRA_POSE_METRICS = ("RR", "RRE_deg", "RTE_m")
 # suffix of the records of a learned run's checkpoint evaluated with a random fine stage
 FINE_CHANCE = "+fine_chance"
+
+
+def _shown(path: Path) -> str:
+    """``path`` relative to the repository when inside it (as records name run folders), else absolute."""
+    try:
+        return str(path.relative_to(ROOT))
+    except ValueError:
+        return str(path)
+
+
+def _launch_commit(allow_dirty: bool, what: str) -> str | None:
+    """The commit the run ``what`` is about to start on; None, with a message, when the code has changed since
+    the script started and the change is not committed (nor allowed): that run would start on code no record
+    could name. Checked before every run because each is a new process on the checkout as it is then."""
+    commit = git_commit()
+    if is_committed(commit) or allow_dirty:
+        return commit
+    print(f"skipped {what}: the code has uncommitted changes since the start ({commit}); commit them and run "
+          "the script again", flush=True)
+    return None
 
 
 def load_records() -> list[dict[str, Any]]:
@@ -128,7 +159,7 @@ def _record(dataset: str, split: str, preset: str, seed: int, budget: str, steps
     record = {
         "dataset": dataset, "split": split, "preset": preset, "seed": seed, "budget": budget,
         "steps": steps, "wall_s": round(wall, 1), "machine": machine_info(), "git_commit": commit,
-        "run_dir": str(run_dir.relative_to(ROOT)), "command": " ".join(command[1:]),
+        "run_dir": _shown(run_dir), "command": " ".join(command[1:]),
         **{m: metrics["overall"][m] for m in METRICS},
         "num_pairs": metrics["num_pairs"], "per_scene": metrics["per_scene"],
     }
@@ -149,15 +180,19 @@ def extra_pose_numbers(metrics: dict[str, Any]) -> dict[str, dict[str, float | N
     }
 
 
-def run_one(dataset: str, budget: str, preset: str, seed: int, threads: int, extra: list[str]) -> list[dict[str, Any]]:
-    """Trains one preset (resuming an interrupted run in the same folder) and returns its records."""
-    run_dir = training_run_dir(dataset, budget, preset, seed)
+def run_one(dataset: str, budget: str, preset: str, seed: int, threads: int, extra: list[str],
+            allow_dirty: bool = False) -> list[dict[str, Any]]:
+    """Trains one preset (resuming an interrupted run in the same folder) and returns its records; none when
+    the code is no longer committed (:func:`_launch_commit`)."""
+    run_dir = training_run_dir(dataset, budget, preset, seed, RUNS_ROOT)
     command = [
         str(ROOT / ".venv" / "bin" / "dmm-align"), "train", f"data={dataset}", f"model={preset}", f"seed={seed}",
         f"experiment={budget}", "logger=csv", f"hydra.run.dir={run_dir}", "trainer.enable_progress_bar=false",
         "data.progress=false", *extra,
     ]
-    commit = git_commit()
+    commit = _launch_commit(allow_dirty, f"{preset} seed {seed}")
+    if commit is None:
+        return []
     earlier = begin_attempt(run_dir)
     returncode, wall = _run_logged(command, threads, run_dir / "benchmark.log")
     if returncode != 0:
@@ -178,27 +213,30 @@ def run_one(dataset: str, budget: str, preset: str, seed: int, threads: int, ext
     return records
 
 
-def fine_chance_one(dataset: str, budget: str, preset: str, seed: int, steps: int, threads: int) -> list[dict[str, Any]]:
+def fine_chance_one(dataset: str, budget: str, preset: str, seed: int, steps: int, threads: int,
+                    allow_dirty: bool = False) -> list[dict[str, Any]]:
     """Evaluates a trained run's checkpoint with a random fine stage (``fine_chance=true``) on val and test.
 
     Its records carry the preset ``<preset>+fine_chance``: chance on that run's own coarse stage, with the
     budget's extraction (the same cap, a random subset); ``steps`` are the trained run's.
     """
-    run_dir = training_run_dir(dataset, budget, preset, seed)
+    run_dir = training_run_dir(dataset, budget, preset, seed, RUNS_ROOT)
     checkpoint = run_dir / "checkpoints" / "last.ckpt"
     if not checkpoint.is_file():
-        print(f"no checkpoint {checkpoint.relative_to(ROOT)}: {preset} seed {seed} has no fine chance", flush=True)
+        print(f"no checkpoint {_shown(checkpoint)}: {preset} seed {seed} has no fine chance", flush=True)
         return []
     records = []
     for split, name in (("val", "metrics_val.json"), ("test", "metrics.json")):
         out_dir = run_dir / "fine_chance" / split
         command = [
-            str(ROOT / ".venv" / "bin" / "dmm-align"), "eval", f"ckpt_path={checkpoint.relative_to(ROOT)}",
+            str(ROOT / ".venv" / "bin" / "dmm-align"), "eval", f"ckpt_path={_shown(checkpoint)}",
             "fine_chance=true", f"split={split}", f"data={dataset}", f"model={preset}", f"seed={seed}",
-            f"experiment={budget}", "logger=csv", f"hydra.run.dir={out_dir.relative_to(ROOT)}",
+            f"experiment={budget}", "logger=csv", f"hydra.run.dir={_shown(out_dir)}",
             "trainer.enable_progress_bar=false", "data.progress=false",
         ]
-        commit = git_commit()
+        commit = _launch_commit(allow_dirty, f"the fine chance of {preset} seed {seed} on {split}")
+        if commit is None:
+            return []
         returncode, wall = _run_logged(command, threads, out_dir / "benchmark.log")
         if returncode != 0:
             print(f"FAILED fine chance of {preset} seed {seed} on {split} (exit {returncode}); "
@@ -270,7 +308,7 @@ def tables(records: list[dict[str, Any]]) -> str:
             "",
             f"Metrics in percent, wall in seconds: mean over seeds {seeds} (per seed in parentheses). "
             f"Command of each run: `dmm-align {_command_template(sample)}` (each record in "
-            f"`{RECORDS.relative_to(ROOT)}` has its own). {_machines(rows_of)}. "
+            f"`{_shown(RECORDS)}` has its own). {_machines(rows_of)}. "
             f"Code: commit{'s' if len(commits) > 1 else ''} {', '.join(commits)}.",
             "",
         ]
@@ -366,9 +404,10 @@ def write_readme(records: list[dict[str, Any]]) -> None:
         ("Refinement effect", "refinement_effect.md"),
     )
     for title, name in sections:
-        path = ROOT / "benchmarks" / "results" / name
+        path = RECORDS.parent / name  # the other scripts' tables, beside the records (their --out)
         if path.is_file():
             text += [f"## {title}", "", _subsection(path), ""]
+    README.parent.mkdir(parents=True, exist_ok=True)  # a fresh --out folder
     README.write_text("\n".join(text))
 
 
@@ -382,6 +421,13 @@ def _store(new: list[dict[str, Any]]) -> None:
     write_json(RECORDS, [r for r in load_records() if _key(r) not in keys] + new)
 
 
+def _move_outputs(out: Path) -> None:
+    """Puts the records, the tables and the run folders under ``out``: ``train_records.json``, ``README.md``
+    and ``runs/`` (the run folders too, since a later run resumes a finished run folder without training)."""
+    global RECORDS, README, RUNS_ROOT
+    RECORDS, README, RUNS_ROOT = out / "train_records.json", out / "README.md", out / "runs"
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--dataset", default="synthetic", help="data config option (synthetic, redkitchen, ...)")
@@ -390,14 +436,27 @@ def main() -> int:
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1])
     parser.add_argument("--jobs", type=int, default=2, help="runs at once")
     parser.add_argument("--threads", type=int, default=1, help="torch threads per run")
-    parser.add_argument("--tables-only", action="store_true", help="only regenerate benchmarks/README.md")
+    parser.add_argument("--tables-only", action="store_true",
+                        help="only regenerate the tables (benchmarks/README.md)")
     parser.add_argument("--replace", action="store_true",
                         help="retrain runs already recorded (their run folders are deleted first) and replace their "
                              "records, e.g. after a change to a preset")
     parser.add_argument("--no-fine-chance", action="store_true",
                         help="skip evaluating each trained checkpoint with a random fine stage")
+    parser.add_argument("--out", type=Path, default=None,
+                        help="folder of the records (train_records.json), the tables (README.md) and the run "
+                             "folders (runs/), instead of benchmarks/results, benchmarks/README.md and "
+                             "benchmarks/runs")
+    add_allow_dirty(parser)
     parser.add_argument("overrides", nargs="*", help="extra Hydra overrides for every run")
     args = parser.parse_args()
+    if args.out is not None:
+        _move_outputs(args.out.resolve())
+    outputs = [RECORDS, README, RUNS_ROOT]
+    require_committed_code(args.allow_dirty, outputs)
+    # a run may start on uncommitted code only where its records stay out of the committed ones: with
+    # --allow-dirty on code that was committed at the start, the outputs may still be benchmarks/results
+    dirty_runs = args.allow_dirty and not any(is_record_path(path) for path in outputs)
     import torch
 
     torch.set_num_threads(args.threads)  # so machine_info() names the thread count every run gets
@@ -408,10 +467,12 @@ def main() -> int:
                 if (args.dataset, args.budget, p, s, "test") not in done]
         if args.replace:
             for preset, seed in todo:
-                shutil.rmtree(training_run_dir(args.dataset, args.budget, preset, seed), ignore_errors=True)
+                run_dir = training_run_dir(args.dataset, args.budget, preset, seed, RUNS_ROOT)
+                shutil.rmtree(run_dir, ignore_errors=True)
         print(f"{len(todo)} run(s) to do, {args.jobs} at a time", flush=True)
         with ThreadPoolExecutor(max_workers=args.jobs) as pool:
-            futures = [pool.submit(run_one, args.dataset, args.budget, p, s, args.threads, args.overrides) for p, s in todo]
+            futures = [pool.submit(run_one, args.dataset, args.budget, p, s, args.threads, args.overrides,
+                                   dirty_runs) for p, s in todo]
             for future in futures:
                 _store(future.result())
         records = load_records()
@@ -424,10 +485,10 @@ def main() -> int:
             print(f"{len(todo)} fine-chance evaluation(s) to do", flush=True)
             for trained in todo:
                 _store(fine_chance_one(args.dataset, args.budget, trained["preset"], trained["seed"], trained["steps"],
-                                       args.threads))
+                                       args.threads, dirty_runs))
         records = load_records()
     write_readme(records)
-    print(f"wrote {README.relative_to(ROOT)}")
+    print(f"wrote {_shown(README)}")
     return 0
 
 

@@ -12,6 +12,10 @@ draw ``dmm-align eval`` makes for the pair).
 Writes ``benchmarks/results/register_<data>.json`` (command, commit, machine, summary per seed, the example
 pair, per-pair rows) and rewrites the generated block of README.md between
 ``<!-- register-results:begin -->`` and ``<!-- register-results:end -->`` from that record alone.
+
+The code must be committed (the script refuses at the start otherwise, before loading anything), so that the
+record and the README's block name the code that made them. ``--allow-dirty`` runs on uncommitted code with
+the record written to ``--out`` outside benchmarks/results and ``--no-readme`` (the block is printed).
 """
 
 from __future__ import annotations
@@ -31,7 +35,9 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
-from _common import git_commit, machine_info, markdown_table, write_json  # noqa: E402
+from _common import (  # noqa: E402
+    RESULTS, add_allow_dirty, machine_info, markdown_table, require_committed_code, write_json,
+)
 
 BEGIN, END = "<!-- register-results:begin -->", "<!-- register-results:end -->"
 
@@ -184,14 +190,23 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
     parser.add_argument("--readme-from", type=Path, metavar="RECORD.json",
                         help="only rewrite README.md's block from a record this script wrote (no runs)")
+    add_allow_dirty(parser, "--out FILE and --no-readme")
     if "--readme-from" in argv:  # --ckpt is not needed then
         for action in parser._actions:
             action.required = False
     args = parser.parse_args(argv)
+    out = args.out or RESULTS / f"register_{args.data}.json"
+    writes = [] if args.readme_from is not None else [out]  # --readme-from writes no record
+    writes += [] if args.no_readme else [ROOT / "README.md"]
+    commit = require_committed_code(args.allow_dirty, writes, "--out FILE and --no-readme")
     if args.readme_from is not None:
         import json
 
-        rewrite_readme(ROOT / "README.md", readme_block(json.loads(args.readme_from.read_text())))
+        block = readme_block(json.loads(args.readme_from.read_text()))
+        if args.no_readme:
+            print(block)
+            return 0
+        rewrite_readme(ROOT / "README.md", block)
         print(f"rewrote README.md's register-results block from {args.readme_from}")
         return 0
 
@@ -243,10 +258,9 @@ def main(argv: list[str] | None = None) -> int:
         f"--intrinsics K.txt --ckpt {rel(args.ckpt)}"
         + ("" if seeds[0] in (0, "eval") else f" --seed {seeds[0]}")
     )
-    out = args.out or ROOT / "benchmarks" / "results" / f"register_{args.data}.json"
     record = {
         "command": shlex.join(["python", "scripts/register_testset.py", *argv]),
-        "commit": git_commit(ROOT),
+        "commit": commit,
         "machine": machine_info(),
         "date": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
         "output": os.path.relpath(out, ROOT),
