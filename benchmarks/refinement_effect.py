@@ -46,7 +46,9 @@ from hydra.utils import instantiate
 from omegaconf import OmegaConf
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import ROOT, append_record, git_commit, machine_info, markdown_table  # noqa: E402
+from _common import (  # noqa: E402
+    ROOT, add_allow_dirty, append_record, machine_info, markdown_table, require_committed_code,
+)
 
 from dmm_align.metrics.registration import THRESHOLD_PRESETS, correspondence_residuals, evaluate_pair  # noqa: E402
 from dmm_align.models.base import HingeInput  # noqa: E402
@@ -212,7 +214,6 @@ def measure(ckpt: Path, variants: list[Variant], max_pairs: int | None, ransac_i
                      for v in variants},
         "ransac_iterations": ransac_iterations,
         "seconds": time.perf_counter() - started,
-        "git_commit": git_commit(),
         "machine": machine_info(),
         "command": "python benchmarks/refinement_effect.py " + str(ckpt),
     }
@@ -343,7 +344,8 @@ def _grid_table(record: dict[str, Any]) -> str:
     return caption + "\n\n" + markdown_table(["start \\ DDIM steps", *map(str, steps)], body)
 
 
-def write_markdown(records: list[dict[str, Any]]) -> None:
+def write_markdown(records: list[dict[str, Any]], path: Path | None = None) -> None:
+    """Writes the records' tables to ``path`` (default ``benchmarks/results/refinement_effect.md``)."""
     commits = sorted({r["git_commit"] for r in records})
     text = [
         "# The refinement's effect: the same checkpoint with the refinement off and on",
@@ -373,7 +375,7 @@ def write_markdown(records: list[dict[str, Any]]) -> None:
             text += [_grid_table(record), ""]
     text += ["Checkpoints: " + ", ".join(f"`{r['checkpoint']}` ({record_kind(r)}, seed {r['seed']}, "
                                          f"{r['num_pairs']} pairs, {r['seconds']:.0f} s)" for r in records) + ".", ""]
-    RESULTS.with_suffix(".md").write_text("\n".join(text))
+    (path or RESULTS.with_suffix(".md")).write_text("\n".join(text))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -390,7 +392,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--steps", nargs="+", type=int, default=[1, 2, 4, 8], help="grid step counts")
     parser.add_argument("--set", dest="overrides", nargs="*", default=[], metavar="KEY=VALUE",
                         help="overrides of the stored run config, e.g. data.raw_root=/path (data only)")
+    parser.add_argument("--out", type=Path, default=RESULTS.parent, help="where refinement_effect.{json,md} go")
+    add_allow_dirty(parser, "--out DIR")
     args = parser.parse_args(argv)
+    out = args.out / RESULTS.name
+    commit = require_committed_code(args.allow_dirty, [out.with_suffix(".json")], "--out DIR")
     for override in args.overrides:
         if not override.startswith("data.") or "=" not in override:
             parser.error(f"--set {override!r}: expected data.KEY=VALUE")
@@ -410,12 +416,13 @@ def main(argv: list[str] | None = None) -> int:
     for ckpt in args.checkpoints:
         if not ckpt.is_file():
             parser.error(f"{ckpt}: no such checkpoint")
-        record = {"kind": kind, **measure(ckpt, variants, args.max_pairs, args.ransac_iterations, args.overrides)}
-        records = append_record(RESULTS.with_suffix(".json"), record,
+        record = {"kind": kind, **measure(ckpt, variants, args.max_pairs, args.ransac_iterations, args.overrides),
+                  "git_commit": commit}
+        records = append_record(out.with_suffix(".json"), record,
                                 replaces=lambda r, path=str(ckpt): r.get("checkpoint") == path and record_kind(r) == kind)
         print(f"{ckpt}: {record['num_pairs']} pairs, {len(variants)} variants in {record['seconds']:.0f} s")
-    write_markdown(records)
-    print(f"wrote {RESULTS.with_suffix('.md').relative_to(ROOT)}")
+    write_markdown(records, out.with_suffix(".md"))
+    print(f"wrote {out.with_suffix('.md')}")
     return 0
 
 

@@ -29,7 +29,7 @@ from typing import Any
 import yaml
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import ROOT, markdown_table, write_json  # noqa: E402
+from _common import ROOT, add_allow_dirty, markdown_table, require_committed_code, write_json  # noqa: E402
 from table5 import _cell, _runs  # noqa: E402
 
 RECORDS = ROOT / "benchmarks" / "results" / "train_records.json"
@@ -108,14 +108,18 @@ def markdown(results: list[dict[str, Any]]) -> str:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--records", type=Path, default=RECORDS, help="the training records (JSON list)")
+    parser.add_argument("--out", type=Path, default=OUT.parent, help="where table4.{json,md} go")
+    add_allow_dirty(parser, "--out DIR")
     args = parser.parse_args(argv)
+    out = args.out / OUT.name
+    require_committed_code(args.allow_dirty, [out.with_suffix(".json")], "--out DIR")
     if not args.records.is_file():
         parser.error(f"{args.records}: no training records")
     records = json.loads(args.records.read_text())
     spec = yaml.safe_load(SPEC.read_text())
     results = [table(records, spec, dataset, budget) for dataset, budget in BUDGETS]
-    write_json(OUT.with_suffix(".json"), results)
-    OUT.with_suffix(".md").write_text(markdown(results))
+    write_json(out.with_suffix(".json"), results)
+    out.with_suffix(".md").write_text(markdown(results))
     print(markdown(results))
     return 0
 

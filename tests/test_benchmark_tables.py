@@ -266,3 +266,63 @@ def test_refinement_effect_matched_count_and_paired_interval() -> None:
     noisy = module.paired_difference([(np.zeros(50), np.random.default_rng(0).normal(0, 1, 50))], resamples=500)
     assert noisy["low"] < noisy["delta"] < noisy["high"]
     assert module.paired_difference([(np.array([np.nan]), np.array([1.0]))])["delta"] is None
+
+
+def _closed_loop_run(folder: Path, registered: list[bool], losses: list[tuple[float, float]], commit: str) -> None:
+    """A finished sweep run: metrics.json (schema 2), pairs.jsonl, a CSV log and sweep_job.json."""
+    folder.mkdir(parents=True)
+    pairs = [{"pair_id": f"k/{i}", "scene": "k", "seed": 0, "step": 1, "IR": 0.1, "PIR": 0.5, "correspondences": 10,
+              "patch_pairs": 5, "RMSE": 0.1, "RRE_deg": 1.0, "RTE_m": 0.1, "registered": r, "pose_source": "ransac"} for i, r in enumerate(registered)]
+    (folder / "pairs.jsonl").write_text("".join(json.dumps(p) + "\n" for p in pairs))
+    rr = sum(registered) / len(registered)
+    (folder / "metrics.json").write_text(json.dumps({
+        "schema": 2, "split": "test", "pose_source": "ransac", "pairs": "pairs.jsonl", "num_pairs": len(pairs),
+        "num_failed": 0, "thresholds": {"inlier_m": 0.05, "fmr_ratio": 0.1, "rmse_m": 0.1},
+        "overall": {"IR": 0.1, "FMR": 1.0, "RR": rr, "PIR": 0.5}, "per_scene": {},
+        "extra_poses": {"dpnp": {"pose_source": "dpnp", "overall": {"RR": rr / 2}, "per_scene": {}}}}))
+    (folder / "csv" / "version_0").mkdir(parents=True)
+    lines = ["step,train/teacher,train/loss"] + [f"{20 * i},{t},{total}" for i, (t, total) in enumerate(losses)]
+    (folder / "csv" / "version_0" / "metrics.csv").write_text("\n".join(lines) + "\n")
+    (folder / "sweep_job.json").write_text(json.dumps({"commit": commit}))
+
+
+def test_closed_loop_rows_compare_with_the_full_model(tmp_path: Path) -> None:
+    module = _benchmark_script("closed_loop")
+    from dmm_align.tables import load_table_spec
+
+    curve = [(4.0, 9.0), (3.0, 8.0), (2.0, 7.0), (1.0, 2.0), (1.0, 2.0), (1.0, 2.0)]
+    for seed in (0, 1):
+        _closed_loop_run(tmp_path / "full" / f"seed{seed}", [True, True, False, False], curve, "abcdef0123")
+        _closed_loop_run(tmp_path / "t3_diffusion_only" / f"seed{seed}", [True, False, False, False], curve,
+                         "abcdef0123")
+    (tmp_path / "t3_coexistence" / "seed0").mkdir(parents=True)  # unfinished: no metrics.json
+    result = module.table(load_table_spec(3), [tmp_path])
+    rows = {row["ablation"]: row for row in result["rows"]}
+    assert rows["full"]["RR"] == [0.5, 0.5] and rows["full"]["RR_dpnp"] == [0.25, 0.25]
+    assert rows["full"]["git_commit"] == ["abcdef0"] and "vs_full" not in rows["full"]
+    difference = rows["t3_diffusion_only"]["vs_full"]["RR"]
+    assert difference["difference"] == pytest.approx(-0.25) and difference["num_pairs"] == 4
+    assert rows["t3_coexistence"]["seeds"] == [] and "vs_full" not in rows["t3_coexistence"]
+    teacher = rows["full"]["losses"]["0"]["train/teacher"]
+    assert teacher["first"] == pytest.approx(3.0) and teacher["last"] == pytest.approx(1.0) and teacher["logged"] == 6
+    text = module.markdown(result)
+    assert "| Matrix diffusion only | `t3_diffusion_only` |" in text and "-25.0 [" in text and "3 -> 1" in text
+
+
+def test_efficiency_report_puts_both_checkpoints_side_by_side() -> None:
+    module = _benchmark_script("efficiency")
+
+    def side(size: float, teacher: str, teacher_params: int) -> dict[str, Any]:
+        return {"machine": "cpu", "pairs": 2, "threads": 1, "size_mib": size, "tensors": 3, "keys": ["cfg"],
+                "teacher": teacher, "parameters": {"total": 10 + teacher_params, "coarse": 10,
+                                                   "teacher": teacher_params, "hinge": 0},
+                "memory": {"peak_rss_mib": 900.0}, "step_s": 1.5,
+                "stage_ms": {"dmm.coarse": 80.0, "dmm.refine": 0.0, "dmm.teacher": 0.0}}
+
+    record = {"checkpoint": "run/last.ckpt", "git_commit": "abc1234",
+              "training": side(21.0, "BundleUncertaintyTeacher", 7), "exported": side(6.5, "NoTeacher", 0)}
+    text = module.markdown([record])
+    assert "| checkpoint file (MiB) | 21.0 | 6.5 |" in text
+    assert "| parameters, teacher | 7 | 0 |" in text and "parameters, hinge" not in text  # empty stages left out
+    assert "| stage coarse (ms, CPU) | 80.0 | 80.0 |" in text and "stage refine" not in text
+    assert "| stage teacher (ms, CPU) | 0.0 | 0.0 |" in text  # kept: it shows the teacher never runs

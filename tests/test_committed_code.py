@@ -15,10 +15,7 @@ import pytest
 
 from dmm_align.paths import REPO_ROOT
 
-# Scripts that write into benchmarks/results without the check yet: they are edited elsewhere and get it
-# there. compare.py is not among the record writers: it writes only where --out says and names no commit.
-NOT_YET_CHECKED = {"benchmarks/refinement_effect.py", "benchmarks/table4.py", "benchmarks/closed_loop.py",
-                   "benchmarks/efficiency.py"}
+# compare.py is not among the record writers: it writes only where --out says and names no commit.
 NOT_A_RECORD_WRITER = {"benchmarks/_common.py", "benchmarks/compare.py"}
 
 
@@ -111,8 +108,8 @@ def _record_writers() -> list[str]:
 
 @pytest.mark.parametrize("script", _record_writers())
 def test_every_record_writer_checks_the_commit_first(script: str) -> None:
-    if script in NOT_A_RECORD_WRITER or script in NOT_YET_CHECKED:
-        pytest.skip(f"{script}: not checked here (see NOT_YET_CHECKED / NOT_A_RECORD_WRITER)")
+    if script in NOT_A_RECORD_WRITER:
+        pytest.skip(f"{script}: not checked here (see NOT_A_RECORD_WRITER)")
     text = (REPO_ROOT / script).read_text()
     assert "add_allow_dirty(parser" in text, f"{script} has no --allow-dirty"
     assert "require_committed_code(args.allow_dirty" in text, f"{script} does not check for uncommitted code"
