@@ -117,7 +117,9 @@ def main() -> int:
         parser.error("--window must be >= 1")
     commit = require_committed_code(args.allow_dirty, [args.out])
     budget_dir = ROOT / "benchmarks" / "runs" / args.dataset / args.budget
-    run_dirs = sorted(p for p in budget_dir.glob("*") if (p / "csv").is_dir()) if budget_dir.is_dir() else []
+    # a folder moved aside by the sweep (<run>.stale-<UTC time>) is no run of the budget's records
+    run_dirs = (sorted(p for p in budget_dir.glob("*") if (p / "csv").is_dir() and ".stale-" not in p.name)
+                if budget_dir.is_dir() else [])
     run_dirs += [p if p.is_absolute() else ROOT / p for p in args.runs]
     if not run_dirs:
         raise SystemExit(f"no run folders under {budget_dir} and no --runs")

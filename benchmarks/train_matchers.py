@@ -4,37 +4,49 @@
     python benchmarks/train_matchers.py --dataset synthetic --budget bench_synthetic --presets matr_baseline --replace
     python benchmarks/train_matchers.py --tables-only
 
-Each (dataset, budget, preset, seed) is one `dmm-align train` run in its own folder under
-benchmarks/runs/; each learned run's checkpoint is then evaluated with a random fine stage (records
-``<preset>+fine_chance``: chance on that run's own coarse stage). Its val and test metrics are appended to benchmarks/results/train_records.json (a run
-already recorded is skipped, so the script can be resumed or extended over several sittings; ``--replace``
-retrains and replaces it), and the tables in benchmarks/README.md are regenerated from all records. The budget is an experiment config
-(conf/experiment/<budget>.yaml): steps, pair caps and RANSAC iterations, the same for every preset.
+Each (dataset, budget, preset, seed) is one ``dmm-align train model=<preset> seed=<seed> experiment=<budget>``
+run in its own folder ``benchmarks/runs/<dataset>/<budget>/<preset>-s<seed>``; each learned run's checkpoint
+is then evaluated with a random fine stage (records ``<preset>+fine_chance``: chance on that run's own coarse
+stage). Its val and test metrics are appended to benchmarks/results/train_records.json (a run already recorded
+is skipped, so the script can be resumed or extended over several sittings; ``--replace`` deletes its run
+folder, retrains it and replaces its records), and the tables in benchmarks/README.md are regenerated from all
+records. The budget is an experiment config (conf/experiment/<budget>.yaml): steps, pair caps and RANSAC
+iterations, the same for every preset.
 
-A run killed before it was recorded resumes from its last checkpoint when the script runs again; its
-``wall_s`` sums its attempts, each killed one up to that checkpoint (``attempts.json`` in the run folder).
+The runs not recorded yet are trained as one sweep (:func:`dmm_align.sweep.run_jobs`, the machinery of
+``dmm-align sweep``): ``--jobs 1`` through Hydra's basic launcher, ``--jobs N`` through joblib (N at once),
+``--threads`` torch threads each. The sweep folder is ``benchmarks/runs/<dataset>/<budget>`` (``plan.json``,
+``sweep_status.json``, its lock: one script per budget at a time); each run folder gets ``sweep_job.json``
+(the fingerprint of its composed config and the code version) and ``sweep.log`` (the run's output). A run
+is recorded as soon as it ends. Running the script again:
 
-The code must be committed: the script refuses at the start otherwise, and skips a run whose code has
-changed since (each run is a new process on the checkout as it is then). ``--allow-dirty --out DIR`` runs
-on uncommitted code with the records, the tables and the run folders under DIR instead
-(``DIR/train_records.json``, ``DIR/README.md``, ``DIR/runs/``), so that a later run on committed code
-neither reads its records nor resumes its runs.
+- skips a recorded run (it is not trained again, whatever its folder holds, unless ``--replace``);
+- records, without training, a run the sweep finished but the script did not record (killed meanwhile);
+- resumes from its last checkpoint a run killed before it finished, on the same config and code;
+- moves aside to ``<run folder>.stale-<UTC time>`` (kept, never deleted) and trains anew a run folder that
+  is not recorded and whose config or code changed, or that has no ``sweep_job.json`` (a folder of this
+  script from before it trained through the sweep: it names no code version; the script says so first).
+
+A record's ``wall_s`` sums its run's attempts (``attempts`` in ``sweep_job.json``), each killed one up to the
+checkpoint the next attempt resumed from.
+
+The code must be committed: the script refuses at the start otherwise, and does not record a run that
+trained on code changed since the start and not committed (the code version its ``sweep_job.json`` names;
+the next call, on committed code, trains it anew). ``--allow-dirty --out DIR`` runs on uncommitted code with
+the records, the tables and the run folders under DIR instead (``DIR/train_records.json``, ``DIR/README.md``,
+``DIR/runs/``), so that a later run on committed code neither reads its records nor resumes its runs.
 """
 
 from __future__ import annotations
 
 import argparse
-import ctypes
 import json
-import os
+import logging
 import shutil
-import signal
-import subprocess
 import sys
 import time
 from collections import Counter
-from collections.abc import Callable
-from concurrent.futures import ThreadPoolExecutor
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -43,6 +55,9 @@ from _common import (  # noqa: E402
     RESULTS, RUNS, add_allow_dirty, git_commit, is_committed, is_record_path, machine_info, markdown_table,
     require_committed_code, training_run_dir, write_json,
 )
+
+from dmm_align import sweep
+from dmm_align.sweep import JobResult, SweepJob
 
 ROOT = Path(__file__).resolve().parents[1]
 # where the records, the tables and the run folders go; main() moves all three under --out
@@ -55,6 +70,8 @@ METRICS = ("IR", "FMR", "RR", "PIR")
 EXTRA_POSE_METRICS = ("RR", "RRE_deg", "RTE_m")
 # suffix of the records of a learned run's checkpoint evaluated with a random fine stage
 FINE_CHANCE = "+fine_chance"
+# the environment of every run (the processes a run starts log offline, whatever logger an override picks)
+RUN_ENV = {"WANDB_MODE": "offline"}
 
 
 def _shown(path: Path) -> str:
@@ -90,64 +107,11 @@ def _fine_chance_key(record: dict[str, Any]) -> tuple:
     return (record["dataset"], record["budget"], record["preset"] + FINE_CHANCE, record["seed"], record["split"])
 
 
-_PR_SET_PDEATHSIG = 1  # prctl option: the signal a process gets when its parent dies
-
-
-def die_with_parent() -> None:
-    """Makes the calling (child) process receive SIGTERM when its parent dies (Linux; elsewhere a no-op).
-
-    A killed sweep then stops its training runs instead of leaving them to train unrecorded beside the next
-    sweep; their last checkpoints stay for the resume.
-    """
-    if sys.platform.startswith("linux"):
-        ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
-
-
-def _run_logged(command: list[str], threads: int, log_path: Path) -> tuple[int, float]:
-    """Runs a dmm-align command with ``threads`` torch threads, appending to ``log_path``; returns (exit code,
-    wall s)."""
-    env = {**os.environ, "OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads), "WANDB_MODE": "offline"}
-    log_path.parent.mkdir(parents=True, exist_ok=True)
-    started = time.perf_counter()
-    with log_path.open("a") as log:
-        log.write(f"=== {time.strftime('%Y-%m-%d %H:%M:%S')} {' '.join(command[1:])}\n")
-        log.flush()
-        result = subprocess.run(command, env=env, stdout=log, stderr=subprocess.STDOUT, cwd=ROOT,
-                                preexec_fn=die_with_parent)
-    return result.returncode, time.perf_counter() - started
-
-
-ATTEMPTS = "attempts.json"
-"""A training run folder's log of its attempts: ``[{"started": epoch s, "counted_s": s}, ...]``."""
-
-
-def begin_attempt(run_dir: Path, now: float | None = None) -> float:
-    """Logs a new attempt of the run in ``run_dir``; returns the seconds that earlier attempts count.
-
-    An earlier attempt that did not finish (the process was killed) counts up to its run's last checkpoint,
-    where this attempt resumes; the steps after that checkpoint are trained again and counted again here.
-    """
-    now = time.time() if now is None else now
-    path = run_dir / ATTEMPTS
-    attempts = json.loads(path.read_text()) if path.is_file() else []
-    checkpoint = run_dir / "checkpoints" / "last.ckpt"
-    saved_at = checkpoint.stat().st_mtime if checkpoint.is_file() else None
-    for attempt in attempts:
-        if attempt.get("counted_s") is None:
-            reached = saved_at is not None and saved_at > attempt["started"]
-            attempt["counted_s"] = round(saved_at - attempt["started"], 1) if reached else 0.0
-    attempts.append({"started": now, "counted_s": None})
-    write_json(path, attempts)
-    return sum(attempt["counted_s"] for attempt in attempts[:-1])
-
-
-def end_attempt(run_dir: Path, wall: float) -> int:
-    """Counts the last attempt of the run in ``run_dir`` with its whole ``wall``; returns the attempts so far."""
-    path = run_dir / ATTEMPTS
-    attempts = json.loads(path.read_text())
-    attempts[-1]["counted_s"] = round(wall, 1)
-    write_json(path, attempts)
-    return len(attempts)
+def _command_text(command: Sequence[str]) -> str:
+    """A record's ``command``: the ``dmm-align`` words from the task on (``train ...``, ``eval ...``)."""
+    words = list(command)
+    start = next((i for i, word in enumerate(words) if word in ("train", "eval")), 1)
+    return " ".join(words[start:])
 
 
 def _record(dataset: str, split: str, preset: str, seed: int, budget: str, steps: int, wall: float, commit: str,
@@ -159,7 +123,7 @@ def _record(dataset: str, split: str, preset: str, seed: int, budget: str, steps
     record = {
         "dataset": dataset, "split": split, "preset": preset, "seed": seed, "budget": budget,
         "steps": steps, "wall_s": round(wall, 1), "machine": machine_info(), "git_commit": commit,
-        "run_dir": _shown(run_dir), "command": " ".join(command[1:]),
+        "run_dir": _shown(run_dir), "command": _command_text(command),
         **{m: metrics["overall"][m] for m in METRICS},
         "num_pairs": metrics["num_pairs"], "per_scene": metrics["per_scene"],
     }
@@ -180,26 +144,57 @@ def extra_pose_numbers(metrics: dict[str, Any]) -> dict[str, dict[str, float | N
     }
 
 
-def run_one(dataset: str, budget: str, preset: str, seed: int, threads: int, extra: list[str],
-            allow_dirty: bool = False) -> list[dict[str, Any]]:
-    """Trains one preset (resuming an interrupted run in the same folder) and returns its records; none when
-    the code is no longer committed (:func:`_launch_commit`)."""
-    run_dir = training_run_dir(dataset, budget, preset, seed, RUNS_ROOT)
-    command = [
-        str(ROOT / ".venv" / "bin" / "dmm-align"), "train", f"data={dataset}", f"model={preset}", f"seed={seed}",
-        f"experiment={budget}", "logger=csv", f"hydra.run.dir={run_dir}", "trainer.enable_progress_bar=false",
-        "data.progress=false", *extra,
-    ]
-    commit = _launch_commit(allow_dirty, f"{preset} seed {seed}")
+def sweep_dir_of(dataset: str, budget: str) -> Path:
+    """The sweep folder of a budget's trainings: ``<runs>/<dataset>/<budget>``, beside its run folders."""
+    return RUNS_ROOT / dataset / budget
+
+
+def plan_runs(dataset: str, budget: str, runs: Sequence[tuple[str, int]], extra: Sequence[str] = ()
+              ) -> list[SweepJob]:
+    """The sweep jobs of ``runs`` (``(preset, seed)``, in their order): ``dmm-align train data=<dataset>
+    experiment=<budget> logger=csv <extra> model=<preset> seed=<seed>`` into
+    ``<runs>/<dataset>/<budget>/<preset>-s<seed>`` (:func:`training_run_dir`).
+
+    Raises:
+        dmm_align.sweep.SweepError: an ``extra`` override the sweep sets per run (``model=``, ``seed=``, the
+            run folder, ``hydra.*``) or one that sweeps several values.
+    """
+    overrides = [f"data={dataset}", f"experiment={budget}", "logger=csv", "trainer.enable_progress_bar=false",
+                 "data.progress=false", *extra]
+    return sweep.plan_jobs(list(runs), overrides,
+                           lambda preset, seed: training_run_dir(dataset, budget, preset, seed, RUNS_ROOT),
+                           group="model")
+
+
+def _record_commit(trained_on: str, start_code: str, start_commit: str, dirty_runs: bool) -> str | None:
+    """The ``git_commit`` of a run's records: ``start_commit`` (the checkout's commit when the script
+    started) when the run trained on the code of the start (``trained_on``, the code version of its
+    ``sweep_job.json``, is ``start_code``), else the commit it names; None when that code was not committed
+    (and ``dirty_runs`` does not allow it): no record could name it."""
+    if trained_on == start_code:
+        return start_commit
+    dirty = trained_on.endswith("-dirty")
+    if dirty and not dirty_runs:
+        return None
+    return trained_on.removesuffix("-dirty")[:7] + ("-dirty" if dirty else "")
+
+
+def run_records(job: SweepJob, dataset: str, budget: str, start_code: str, start_commit: str,
+                dirty_runs: bool = False) -> list[dict[str, Any]]:
+    """The val and test records of a job the sweep finished, from its run folder (``metrics_val.json``,
+    ``metrics.json``, ``config.yaml``) and its ``sweep_job.json`` (the command, the code, the wall seconds
+    over its attempts); none, with a message, when it trained on code no record could name
+    (:func:`_record_commit`)."""
+    run_dir, preset, seed = job.run_dir, job.row, job.seed
+    job_record = sweep.read_job_record(run_dir) or {}
+    trained_on = str(job_record.get("commit"))
+    commit = _record_commit(trained_on, start_code, start_commit, dirty_runs)
     if commit is None:
+        print(f"not recorded: {preset} seed {seed} trained on code with uncommitted changes ({trained_on}); "
+              "commit them and run the script again (it trains the run anew)", flush=True)
         return []
-    earlier = begin_attempt(run_dir)
-    returncode, wall = _run_logged(command, threads, run_dir / "benchmark.log")
-    if returncode != 0:
-        print(f"FAILED {preset} seed {seed} (exit {returncode}); see {run_dir / 'benchmark.log'}", flush=True)
-        return []
-    attempts = end_attempt(run_dir, wall)
-    wall += earlier
+    wall = job_record.get("total_wall_s", job_record.get("wall_s")) or 0.0
+    command = job_record.get("command") or sweep.train_command(job)
     config = (run_dir / "config.yaml").read_text()
     steps = next((int(line.split(":")[1]) for line in config.splitlines() if line.strip().startswith("max_steps:")), -1)
     records = [
@@ -207,10 +202,74 @@ def run_one(dataset: str, budget: str, preset: str, seed: int, threads: int, ext
                 json.loads((run_dir / name).read_text()))
         for split, name in (("val", "metrics_val.json"), ("test", "metrics.json"))
     ]
+    attempts = len(job_record.get("attempts") or [])
     resumed = f" ({attempts} attempts)" if attempts > 1 else ""
     print(f"done {dataset}/{budget} {preset} seed {seed} in {wall:.0f} s{resumed}: "
           + ", ".join(f"test {m} {records[1][m]}" for m in METRICS), flush=True)
     return records
+
+
+def _legacy_folders(jobs: Sequence[SweepJob]) -> list[Path]:
+    """The jobs' run folders that hold files but no ``sweep_job.json``: trained by this script before it ran
+    through the sweep (or by hand); the sweep moves them aside as stale."""
+    return [job.run_dir for job in jobs if job.run_dir.is_dir() and any(job.run_dir.iterdir())
+            and sweep.read_job_record(job.run_dir) is None]
+
+
+def train_runs(jobs: Sequence[SweepJob], dataset: str, budget: str, parallel: int, threads: int,
+               start_code: str, start_commit: str, dirty_runs: bool = False,
+               store: Callable[[list[dict[str, Any]]], None] | None = None,
+               poll_s: float = 10.0) -> list[JobResult]:
+    """Trains ``jobs`` (:func:`plan_runs`) as one sweep (:func:`dmm_align.sweep.run_jobs`) and hands each
+    finished run's records (:func:`run_records`) to ``store`` as soon as it ends.
+
+    ``parallel`` runs at once: Hydra's basic launcher for one, joblib for more; ``threads`` torch threads
+    each. A job the sweep finished earlier is not trained again (its records are made from its folder); a
+    failed one is reported with its log (``sweep.log``) and recorded nowhere.
+
+    Returns:
+        Every job's outcome (:class:`dmm_align.sweep.JobResult`), in the jobs' order.
+    """
+    for folder in _legacy_folders(jobs):
+        print(f"{_shown(folder)} has no {sweep.JOB_FILE} (a run folder of this script from before it trained "
+              "through the sweep) and no record: it is moved aside to "
+              f"{folder.name}{sweep.STALE_MARK}<UTC time> and trained anew", flush=True)
+
+    def ended(job: SweepJob, result: JobResult) -> None:
+        if result.status in ("done", "skipped"):
+            records = run_records(job, dataset, budget, start_code, start_commit, dirty_runs)
+            if store is not None and records:
+                store(records)
+            return
+        code = "" if result.exit_code is None else f", exit {result.exit_code}"
+        tail = "".join(f"\n    {line}" for line in (result.error_tail or "").splitlines()[-8:])
+        log_path = job.run_dir / sweep.LOG_FILE
+        print(f"FAILED {job.row} seed {job.seed} ({result.status}{code}); see {log_path}{tail}", flush=True)
+
+    launcher = "basic" if parallel <= 1 else "joblib"
+    about = {"script": "benchmarks/train_matchers.py", "dataset": dataset, "budget": budget}
+    return sweep.run_jobs(jobs, sweep_dir_of(dataset, budget), launcher, max(1, parallel), threads,
+                          about=about, cwd=ROOT, env=RUN_ENV, on_result=ended, poll_s=poll_s)
+
+
+def fine_chance_command(dataset: str, budget: str, preset: str, seed: int, split: str, checkpoint: Path,
+                        out_dir: Path) -> list[str]:
+    """The ``dmm-align eval`` of a trained run's checkpoint with a random fine stage on ``split``."""
+    return [
+        sys.executable, "-m", "dmm_align.cli.main", "eval", f"ckpt_path={_shown(checkpoint)}",
+        "fine_chance=true", f"split={split}", f"data={dataset}", f"model={preset}", f"seed={seed}",
+        f"experiment={budget}", "logger=csv", f"hydra.run.dir={_shown(out_dir)}",
+        "trainer.enable_progress_bar=false", "data.progress=false",
+    ]
+
+
+def _run_eval(command: list[str], threads: int, log_path: Path) -> tuple[int, float]:
+    """Runs ``command`` (from the repository, :data:`RUN_ENV`) through :func:`dmm_align.sweep.run_process`,
+    its output appended to ``log_path``; returns (exit code, wall s)."""
+    log_path.parent.mkdir(parents=True, exist_ok=True)
+    with log_path.open("a") as log:
+        log.write(f"=== {time.strftime('%Y-%m-%d %H:%M:%S')} {_command_text(command)}\n")
+        return sweep.run_process(command, log, threads, cwd=ROOT, env=RUN_ENV)
 
 
 def fine_chance_one(dataset: str, budget: str, preset: str, seed: int, steps: int, threads: int,
@@ -228,16 +287,11 @@ def fine_chance_one(dataset: str, budget: str, preset: str, seed: int, steps: in
     records = []
     for split, name in (("val", "metrics_val.json"), ("test", "metrics.json")):
         out_dir = run_dir / "fine_chance" / split
-        command = [
-            str(ROOT / ".venv" / "bin" / "dmm-align"), "eval", f"ckpt_path={_shown(checkpoint)}",
-            "fine_chance=true", f"split={split}", f"data={dataset}", f"model={preset}", f"seed={seed}",
-            f"experiment={budget}", "logger=csv", f"hydra.run.dir={_shown(out_dir)}",
-            "trainer.enable_progress_bar=false", "data.progress=false",
-        ]
+        command = fine_chance_command(dataset, budget, preset, seed, split, checkpoint, out_dir)
         commit = _launch_commit(allow_dirty, f"the fine chance of {preset} seed {seed} on {split}")
         if commit is None:
             return []
-        returncode, wall = _run_logged(command, threads, out_dir / "benchmark.log")
+        returncode, wall = _run_eval(command, threads, out_dir / "benchmark.log")
         if returncode != 0:
             print(f"FAILED fine chance of {preset} seed {seed} on {split} (exit {returncode}); "
                   f"see {out_dir / 'benchmark.log'}", flush=True)
@@ -428,7 +482,7 @@ def _move_outputs(out: Path) -> None:
     RECORDS, README, RUNS_ROOT = out / "train_records.json", out / "README.md", out / "runs"
 
 
-def main() -> int:
+def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--dataset", default="synthetic", help="data config option (synthetic, redkitchen, ...)")
     parser.add_argument("--budget", default="bench_synthetic", help="experiment config with the training budget")
@@ -449,32 +503,41 @@ def main() -> int:
                              "benchmarks/runs")
     add_allow_dirty(parser)
     parser.add_argument("overrides", nargs="*", help="extra Hydra overrides for every run")
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
+    if args.jobs < 1 or args.threads < 1:
+        parser.error("--jobs and --threads take an integer >= 1")
     if args.out is not None:
         _move_outputs(args.out.resolve())
     outputs = [RECORDS, README, RUNS_ROOT]
-    require_committed_code(args.allow_dirty, outputs)
+    start_commit = require_committed_code(args.allow_dirty, outputs)
     # a run may start on uncommitted code only where its records stay out of the committed ones: with
     # --allow-dirty on code that was committed at the start, the outputs may still be benchmarks/results
     dirty_runs = args.allow_dirty and not any(is_record_path(path) for path in outputs)
     import torch
+    from hydra.errors import HydraException
+    from omegaconf.errors import OmegaConfBaseException
 
+    if not logging.getLogger().handlers:  # the sweep's messages: which runs it skips, resumes, moves aside
+        logging.basicConfig(level=logging.INFO, format="[sweep] %(message)s", stream=sys.stderr)
     torch.set_num_threads(args.threads)  # so machine_info() names the thread count every run gets
     records = load_records()
     if not args.tables_only:
         done = set() if args.replace else {_key(r) for r in records}
         todo = [(p, s) for s in args.seeds for p in args.presets
                 if (args.dataset, args.budget, p, s, "test") not in done]
+        try:
+            jobs = plan_runs(args.dataset, args.budget, todo, args.overrides)
+            for job in jobs:  # every config composes before a folder is deleted or a run starts
+                sweep.job_fingerprint(job)
+        except (ValueError, HydraException, OmegaConfBaseException) as error:
+            parser.error(str(error))
         if args.replace:
-            for preset, seed in todo:
-                run_dir = training_run_dir(args.dataset, args.budget, preset, seed, RUNS_ROOT)
-                shutil.rmtree(run_dir, ignore_errors=True)
+            for job in jobs:
+                shutil.rmtree(job.run_dir, ignore_errors=True)
         print(f"{len(todo)} run(s) to do, {args.jobs} at a time", flush=True)
-        with ThreadPoolExecutor(max_workers=args.jobs) as pool:
-            futures = [pool.submit(run_one, args.dataset, args.budget, p, s, args.threads, args.overrides,
-                                   dirty_runs) for p, s in todo]
-            for future in futures:
-                _store(future.result())
+        if jobs:
+            train_runs(jobs, args.dataset, args.budget, args.jobs, args.threads, sweep.code_version(),
+                       start_commit, dirty_runs, store=_store)
         records = load_records()
         if not args.no_fine_chance:
             learned = [p for p in args.presets if p != "chance"]

@@ -5,6 +5,11 @@ gives its rows of ours (rows quoted from other methods, and rows marked ``built:
 row x seed is a :class:`SweepJob` whose run folder is ``<sweep_dir>/<row>/seed<k>``: the layout
 ``dmm-align tables <sweep_dir>`` reads (it finds runs by their ``config.yaml``, ``model.name`` being the row).
 
+A job selects its row through a config group, ``ablation=<row>`` for a table's rows; :func:`plan_jobs` (and
+:func:`make_job`) build jobs of any group and run folders, e.g. ``model=<preset>`` in
+``benchmarks/runs/<dataset>/<budget>/<preset>-s<seed>``: ``benchmarks/train_matchers.py`` trains its presets
+through :func:`run_jobs`, the same machinery as ``dmm-align sweep`` (:func:`run_sweep`).
+
 Each job has a **fingerprint** (:func:`job_fingerprint`): a hash of its fully composed and resolved train
 config (composed as ``dmm-align train`` composes it) without the keys that do not change what is trained
 (:data:`VOLATILE_KEYS`: the run folder, display switches), and the **code version** (:func:`code_version`:
@@ -19,13 +24,20 @@ from it; a commit of documentation or records alone leaves finished runs finishe
 - ``stale``: a folder of another config or code (or without ``sweep_job.json``): moved aside to
   ``<run_dir>.stale-<UTC time>`` (never deleted; ``dmm-align tables`` skips such folders) and run anew.
 
-Running (:func:`run_sweep`): the jobs to run go into ``<sweep_dir>/plan.json``, and one Hydra multirun of
-``dmm-align sweep-job`` (``conf/sweep_job.yaml``) runs them through a Hydra launcher (:data:`LAUNCHERS`:
-``basic`` one after another, ``joblib`` in parallel local processes, ``submitit_local`` / ``submitit_slurm``
-through submitit). Each Hydra job (:func:`run_planned_job`) starts its ``dmm-align train`` as a process of its
-own, output to ``<run_dir>/sweep.log``, with ``OMP_NUM_THREADS = MKL_NUM_THREADS`` = the cores over the jobs
-that run at once. A failed job writes ``error.txt`` (the log's last lines) and does not stop the others;
-``<sweep_dir>/sweep_status.json`` records every job's outcome.
+Running (:func:`run_jobs`, for a table :func:`run_sweep`): the jobs to run go into ``<sweep_dir>/plan.json``
+(the sweep folder holds the plan, the status, the lock and the Hydra folders; the run folders may lie
+elsewhere), and one Hydra multirun of ``dmm-align sweep-job`` (``conf/sweep_job.yaml``) runs them through a
+Hydra launcher (:data:`LAUNCHERS`: ``basic`` one after another, ``joblib`` in parallel local processes,
+``submitit_local`` / ``submitit_slurm`` through submitit). Each Hydra job (:func:`run_planned_job`) starts its
+``dmm-align train`` as a process of its own (:func:`run_process`), output to ``<run_dir>/sweep.log``, with
+``OMP_NUM_THREADS = MKL_NUM_THREADS`` = the cores over the jobs that run at once. A failed job writes
+``error.txt`` (the log's last lines) and does not stop the others; ``<sweep_dir>/sweep_status.json`` records
+every job's outcome.
+
+A resumed job's ``sweep_job.json`` keeps its earlier attempts (``attempts``: when each started and the seconds
+it counts, :func:`begin_attempt`): one killed (or failed) counts up to the last checkpoint saved after it
+started, where the next attempt resumes; ``total_wall_s`` is their sum once the job is done (``wall_s``: the
+last attempt alone).
 """
 
 from __future__ import annotations
@@ -45,7 +57,7 @@ import socket
 import subprocess
 import sys
 import time
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
@@ -58,10 +70,12 @@ if TYPE_CHECKING:  # dmm_align.tables imports lightning (seconds): the job runne
 
 __all__ = [
     "LAUNCHERS", "JOB_STATUSES", "VOLATILE_KEYS", "CODE_PATHS", "JOB_FILE", "LOG_FILE", "PLAN_FILE", "STATUS_FILE",
-    "SweepError", "SweepJob", "JobState", "JobResult", "load_spec", "plan_sweep", "run_dir_of", "train_command",
+    "SweepError", "SweepJob", "JobState", "JobResult", "load_spec", "plan_sweep", "plan_jobs", "make_job",
+    "run_dir_of", "train_command",
     "job_config", "job_fingerprint", "fingerprint_config", "code_version", "read_job_record", "write_job_record",
     "inspect_job", "job_status", "set_aside", "parallel_jobs", "launcher_command", "run_planned_job", "run_sweep",
-    "die_with_parent", "default_sweep_dir", "check_overrides", "config_changes", "available_cores",
+    "run_jobs", "run_process", "begin_attempt", "die_with_parent", "default_sweep_dir", "check_overrides",
+    "config_changes", "available_cores",
 ]
 
 log = logging.getLogger(__name__)
@@ -84,8 +98,8 @@ ERROR_FILE = "error.txt"
 LOCK_FILE = ".sweep.lock"
 HYDRA_JOBS_DIR = ".hydra_jobs"
 STALE_MARK = ".stale-"
-# overrides the sweep sets itself, one value per job
-_RESERVED_KEYS = ("seed", "ablation", "hydra.run.dir", "paths.run_dir")
+# overrides the sweep sets itself, one value per job (besides the group a job selects its row with)
+_RESERVED_KEYS = ("seed", "hydra.run.dir", "paths.run_dir")
 # display switches a sweep adds (the output goes to a log file), unless the user sets them
 _QUIET = ("trainer.enable_progress_bar=false", "data.progress=false")
 _RUN_DIR_PLACEHOLDER = "__run_dir__"
@@ -105,17 +119,20 @@ class SweepJob:
     """One row x seed of a sweep.
 
     Attributes:
-        row: the row's ablation preset (``ablations/ablation/<row>.yaml``).
+        row: what the job trains, the option of config group ``group``: a table's ablation preset
+            (``ablations/ablation/<row>.yaml``), or a model preset (``conf/model/<row>.yaml``).
         seed: the training seed.
-        run_dir: its run folder, ``<sweep_dir>/<row>/seed<seed>`` (absolute).
-        overrides: the ``dmm-align train`` overrides: the user's, then ``ablation=``, ``seed=`` and
+        run_dir: its run folder (absolute): ``<sweep_dir>/<row>/seed<seed>`` in a table's sweep.
+        overrides: the ``dmm-align train`` overrides: the user's, then ``<group>=<row>``, ``seed=`` and
             ``hydra.run.dir=``.
+        group: the config group the row is an option of: ``ablation`` (a table's rows) or ``model``.
     """
 
     row: str
     seed: int
     run_dir: Path
     overrides: tuple[str, ...]
+    group: str = "ablation"
 
     @property
     def name(self) -> str:
@@ -183,17 +200,20 @@ def _parse_overrides(overrides: Sequence[str]) -> list[Any]:
         raise SweepError(f"bad train override: {error}") from None
 
 
-def check_overrides(overrides: Sequence[str]) -> None:
-    """Rejects overrides a sweep cannot take: the keys it sets per job, sweeps, Hydra's own settings.
+def check_overrides(overrides: Sequence[str], group: str = "ablation") -> None:
+    """Rejects overrides a sweep cannot take: the keys it sets per job (``seed``, the run folder and
+    ``group``, the config group its jobs select their row with), sweeps, Hydra's own settings.
 
     Raises:
         SweepError: naming the override and what to use instead.
     """
+    reserved = (*_RESERVED_KEYS, group)
     for text, override in zip(overrides, _parse_overrides(overrides)):
         key = override.key_or_group
-        if key in _RESERVED_KEYS:
-            raise SweepError(f"train override {text!r}: the sweep sets {key} per job (rows from the table, "
-                             "seeds with seeds=0,1, run folders under sweep_dir=)")
+        if key in reserved:
+            where = (f"one job per {group} option and seed, each in its own run folder" if group != "ablation"
+                     else "rows from the table, seeds with seeds=0,1, run folders under sweep_dir=")
+            raise SweepError(f"train override {text!r}: the sweep sets {key} per job ({where})")
         if key == "hydra" or key.startswith(("hydra.", "hydra/")):
             raise SweepError(f"train override {text!r}: Hydra settings are the sweep's (launcher=, launcher.KEY=)")
         if override.is_sweep_override():
@@ -235,7 +255,7 @@ def plan_sweep(
             raise SweepError(f"rows {unknown} are not rows of table {spec.number} ({spec.path}); its rows: "
                              f"{', '.join(ours)}")
     sweep_dir = Path(sweep_dir).absolute()
-    jobs = []
+    runs = []
     for row in spec.rows:
         if row.ablation is None:
             log.info("table %d, %r: quoted from another method (no ablation preset): not run", spec.number,
@@ -247,13 +267,43 @@ def plan_sweep(
             log.warning("table %d, %r: marked built: false in %s (its components do not exist yet): not run",
                         spec.number, row.name, spec.path)
             continue
-        for seed in seeds:
-            run_dir = run_dir_of(sweep_dir, row.ablation, int(seed))
-            jobs.append(SweepJob(row.ablation, int(seed), run_dir, (
-                *overrides, f"ablation={row.ablation}", f"seed={int(seed)}",
-                f"hydra.run.dir={_hydra_value(str(run_dir))}",
-            )))
-    return jobs
+        runs += [(row.ablation, int(seed)) for seed in seeds]
+    return plan_jobs(runs, overrides, lambda row, seed: run_dir_of(sweep_dir, row, seed))
+
+
+def make_job(row: str, seed: int, run_dir: str | os.PathLike[str], overrides: Sequence[str] = (),
+             group: str = "ablation") -> SweepJob:
+    """The job ``dmm-align train <overrides> <group>=<row> seed=<seed> hydra.run.dir=<run_dir>`` (``run_dir``
+    made absolute). The overrides are not checked here (:func:`check_overrides`, :func:`plan_jobs`)."""
+    run_dir = Path(run_dir).absolute()
+    return SweepJob(row, int(seed), run_dir, (
+        *overrides, f"{group}={row}", f"seed={int(seed)}", f"hydra.run.dir={_hydra_value(str(run_dir))}",
+    ), group)
+
+
+def plan_jobs(
+    runs: Sequence[tuple[str, int]],
+    overrides: Sequence[str],
+    run_dir: Callable[[str, int], str | os.PathLike[str]],
+    group: str = "ablation",
+) -> list[SweepJob]:
+    """One job per ``(row, seed)`` of ``runs``, in their order (:func:`make_job`).
+
+    Args:
+        runs: the rows (options of ``group``) and seeds to train.
+        overrides: ``dmm-align train`` overrides of every job.
+        run_dir: the run folder of a row and seed.
+        group: the config group a row is an option of: ``ablation`` (a table's rows), ``model`` (presets).
+
+    Raises:
+        SweepError: a row and seed twice, an override the sweep sets itself (``group=``, ``seed=``, the run
+            folder, ``hydra.*``) or that sweeps.
+    """
+    check_overrides(overrides, group)
+    twice = sorted({f"{row} seed {seed}" for row, seed in runs if list(runs).count((row, seed)) > 1})
+    if twice:
+        raise SweepError(f"each row and seed runs once; twice: {', '.join(twice)}")
+    return [make_job(row, seed, run_dir(row, int(seed)), overrides, group) for row, seed in runs]
 
 
 def default_sweep_dir(table_number: int, overrides: Sequence[str]) -> Path:
@@ -497,11 +547,70 @@ def _tail(path: Path, start: int, lines: int = _TAIL_LINES) -> str:
     return "\n".join(kept[-lines:]) or "(no output)"
 
 
+def run_process(command: Sequence[str], log: TextIO, threads: int, cwd: str | os.PathLike[str] | None = None,
+                env: Mapping[str, str] | None = None) -> tuple[int, float]:
+    """Runs ``command`` with ``OMP_NUM_THREADS = MKL_NUM_THREADS = threads``, its output (stdout and stderr)
+    appended to the open file ``log``; the process dies with its caller (:func:`die_with_parent`).
+
+    Args:
+        command: the process and its arguments.
+        log: an open text file (flushed before the process starts).
+        threads: the torch threads of the process.
+        cwd: its working folder (default this process's).
+        env: variables added to this process's environment.
+
+    Returns:
+        ``(exit code, wall seconds)``; the exit code is 127 (the reason written to ``log``) when the process
+        could not start.
+    """
+    env = {**os.environ, **(env or {}), "OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads),
+           "PYTHONUNBUFFERED": "1"}
+    log.flush()
+    started = time.perf_counter()
+    try:
+        code = subprocess.run(list(command), stdout=log, stderr=subprocess.STDOUT, env=env, check=False,
+                              cwd=cwd or None, preexec_fn=die_with_parent).returncode
+    except OSError as error:
+        log.write(f"could not start {command[0]}: {error}\n")
+        code = 127
+    return code, time.perf_counter() - started
+
+
+def begin_attempt(attempts: Sequence[Mapping[str, Any]], checkpoint: Path, now: float | None = None
+                  ) -> list[dict[str, Any]]:
+    """A run's attempts (``{"started": epoch s, "counted_s": s}``), with a new one started at ``now``.
+
+    An earlier attempt not counted yet (``counted_s`` None: killed, or failed) counts up to ``checkpoint``'s
+    modification time when that checkpoint was saved after the attempt started (the new attempt resumes
+    there; the steps after it are trained, and counted, again), else 0 s. The new attempt's ``counted_s`` is
+    None until it ends (the caller sets its wall seconds when it succeeds).
+    """
+    now = time.time() if now is None else now
+    saved_at = checkpoint.stat().st_mtime if checkpoint.is_file() else None
+    out = []
+    for attempt in attempts:
+        attempt = dict(attempt)
+        if attempt.get("counted_s") is None:
+            reached = saved_at is not None and saved_at > attempt["started"]
+            attempt["counted_s"] = round(saved_at - attempt["started"], 1) if reached else 0.0
+        out.append(attempt)
+    return [*out, {"started": now, "counted_s": None}]
+
+
+def _earlier_attempts(run_dir: Path, fingerprint: str, commit: str) -> list[dict[str, Any]]:
+    """The attempts in the folder's ``sweep_job.json`` when it is a record of this job and code (a resume)."""
+    record = read_job_record(run_dir) or {}
+    if record.get("fingerprint") != fingerprint or record.get("commit") != commit:
+        return []
+    return [a for a in record.get("attempts") or [] if isinstance(a, dict) and "started" in a]
+
+
 def run_planned_job(plan_path: Path, index: int) -> int:
     """Runs job ``index`` of a ``plan.json``: its training process, logged to ``<run_dir>/sweep.log``.
 
-    Writes ``sweep_job.json`` (fingerprint, code version, config, command) when it starts and adds the
-    outcome (exit code, wall seconds, the log's last lines on failure) when it ends; a failed job also writes
+    Writes ``sweep_job.json`` (fingerprint, code version, config, command, attempts) when it starts and adds
+    the outcome (exit code, wall seconds, the log's last lines on failure; once done, ``total_wall_s`` over
+    its attempts, :func:`begin_attempt`) when it ends; a failed job also writes
     ``error.txt`` (what ``dmm-align tables`` shows for a missing row). Never raises for a failed training:
     the launcher runs the other jobs.
 
@@ -519,16 +628,17 @@ def run_planned_job(plan_path: Path, index: int) -> int:
     if commit != plan["commit"]:
         log.warning("%s/seed%s: the code changed since the sweep started (%s, now %s)", entry["row"], entry["seed"],
                     plan["commit"], commit)
+    attempts = begin_attempt(_earlier_attempts(run_dir, entry["fingerprint"], commit),
+                             run_dir / "checkpoints" / "last.ckpt")
     record = {
         "schema": 1, "plan_id": plan["plan_id"], "row": entry["row"], "seed": entry["seed"],
         "run_dir": str(run_dir),
         "fingerprint": entry["fingerprint"], "commit": commit, "overrides": entry["overrides"],
         "command": entry["command"], "threads": threads, "host": socket.gethostname(), "started_utc": _utc(),
-        "state": "running", "config": entry["config"],
+        "state": "running", "attempts": attempts, "config": entry["config"],
     }
     write_job_record(run_dir, record)
     log_path = run_dir / LOG_FILE
-    env = {**os.environ, "OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads), "PYTHONUNBUFFERED": "1"}
     with log_path.open("a", encoding="utf-8") as handle:
         handle.write(f"=== {_utc()} {entry['row']} seed {entry['seed']} ({entry['before']}; {threads} threads) on "
                      f"{socket.gethostname()}\n")
@@ -538,14 +648,7 @@ def run_planned_job(plan_path: Path, index: int) -> int:
         handle.flush()
         start = handle.tell()  # this attempt's output starts here (the tail of a failure is taken from it)
         log.info("%s/seed%s: started (%d threads), log %s", entry["row"], entry["seed"], threads, log_path)
-        started = time.perf_counter()
-        try:
-            code = subprocess.run(entry["command"], stdout=handle, stderr=subprocess.STDOUT, env=env, check=False,
-                                  cwd=plan.get("cwd") or None, preexec_fn=die_with_parent).returncode
-        except OSError as error:
-            handle.write(f"could not start {entry['command'][0]}: {error}\n")
-            code = 127
-        wall = time.perf_counter() - started
+        code, wall = run_process(entry["command"], handle, threads, cwd=plan.get("cwd"))
         if code == 0 and not (run_dir / "metrics.json").is_file():
             handle.write("exit code 0 but no metrics.json (test_after_fit=false?): the table has no numbers\n")
             code = 1
@@ -554,6 +657,9 @@ def run_planned_job(plan_path: Path, index: int) -> int:
         handle.write(f"=== {_utc()} exit code {code} after {wall:.1f} s\n")
     record.update(state="done" if code == 0 else "failed", exit_code=code, wall_s=round(wall, 1),
                   finished_utc=_utc())
+    if code == 0:  # a failed attempt counts up to its last checkpoint when the job runs again
+        attempts[-1]["counted_s"] = round(wall, 1)
+        record["total_wall_s"] = round(sum(a["counted_s"] for a in attempts), 1)
     if code != 0:
         record["error_tail"] = tail
         (run_dir / ERROR_FILE).write_text(f"dmm-align train exited with code {code}; last lines of {log_path}:\n"
@@ -583,7 +689,7 @@ def _locked(sweep_dir: Path) -> Iterator[None]:
         try:
             fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError:
-            raise SweepError(f"another `dmm-align sweep` is running on {sweep_dir} "
+            raise SweepError(f"another sweep is running on {sweep_dir} "
                              f"(it holds {sweep_dir / LOCK_FILE})") from None
         try:
             yield
@@ -629,34 +735,42 @@ def launcher_command(plan_path: Path, indices: Sequence[int], launcher: str, job
 def _plan_entry(index: int, job: SweepJob, fingerprint: str, config: dict[str, Any], state: JobState,
                 notes: list[str]) -> dict[str, Any]:
     return {
-        "index": index, "row": job.row, "seed": job.seed, "run_dir": str(job.run_dir),
+        "index": index, "row": job.row, "group": job.group, "seed": job.seed, "run_dir": str(job.run_dir),
         "overrides": list(job.overrides), "command": train_command(job), "fingerprint": fingerprint,
         "before": state.status, "reason": state.reason, "notes": notes, "config": config,
     }
 
 
+def _ended(plan: dict[str, Any], entry: dict[str, Any]) -> bool:
+    """Whether the job of ``entry`` ran in this plan and ended (its record has this plan's exit code)."""
+    record = read_job_record(Path(entry["run_dir"])) or {}
+    return record.get("plan_id") == plan["plan_id"] and record.get("exit_code") is not None
+
+
+def _result(plan: dict[str, Any], entry: dict[str, Any], ran: set[int], launcher_code: int | None,
+            hydra_dir: Path) -> JobResult:
+    common = {key: entry[key] for key in ("row", "seed", "run_dir", "before")}
+    record = read_job_record(Path(entry["run_dir"])) or {}
+    if entry["index"] not in ran:
+        return JobResult(**common, status="skipped", wall_s=record.get("wall_s"))
+    if record.get("plan_id") == plan["plan_id"] and record.get("exit_code") is not None:
+        code = int(record["exit_code"])
+        return JobResult(**common, status="done" if code == 0 else "failed", exit_code=code,
+                         wall_s=record.get("wall_s"), error_tail=record.get("error_tail"))
+    started = record.get("plan_id") == plan["plan_id"]
+    why = ("it started but did not end (killed?)" if started else "it did not start") + (
+        f"; the launcher's exit code: {launcher_code}; see {hydra_dir}")
+    return JobResult(**common, status="unfinished", error_tail=why)
+
+
 def _collect(plan: dict[str, Any], ran: set[int], launcher_code: int | None, hydra_dir: Path) -> list[JobResult]:
-    results = []
-    for entry in plan["jobs"]:
-        common = {key: entry[key] for key in ("row", "seed", "run_dir", "before")}
-        record = read_job_record(Path(entry["run_dir"])) or {}
-        if entry["index"] not in ran:
-            results.append(JobResult(**common, status="skipped", wall_s=record.get("wall_s")))
-        elif record.get("plan_id") == plan["plan_id"] and record.get("exit_code") is not None:
-            code = int(record["exit_code"])
-            results.append(JobResult(**common, status="done" if code == 0 else "failed", exit_code=code,
-                                     wall_s=record.get("wall_s"), error_tail=record.get("error_tail")))
-        else:
-            started = record.get("plan_id") == plan["plan_id"]
-            why = ("it started but did not end (killed?)" if started else "it did not start") + (
-                f"; the launcher's exit code: {launcher_code}; see {hydra_dir}")
-            results.append(JobResult(**common, status="unfinished", error_tail=why))
-    return results
+    return [_result(plan, entry, ran, launcher_code, hydra_dir) for entry in plan["jobs"]]
 
 
-def _status_document(plan: dict[str, Any], results: Sequence[JobResult], finished: bool) -> dict[str, Any]:
+def _status_document(plan: dict[str, Any], results: Sequence[JobResult], finished: bool,
+                     about: Mapping[str, Any]) -> dict[str, Any]:
     return {
-        "schema": 1, "plan_id": plan["plan_id"], "table": plan["table"], "spec": plan["spec"],
+        "schema": 1, "plan_id": plan["plan_id"], **about,
         "sweep_dir": plan["sweep_dir"], "commit": plan["commit"], "launcher": plan["launcher"],
         "started_utc": plan["created_utc"], "finished_utc": _utc() if finished else None,
         "jobs": [vars(result) for result in results],
@@ -674,28 +788,59 @@ def run_sweep(
     dry_run: bool = False,
     out: TextIO | None = None,
 ) -> list[JobResult]:
-    """Runs the unfinished ``jobs`` through ``launcher`` and returns every job's outcome.
+    """A table's jobs (:func:`plan_sweep`) through :func:`run_jobs`, ``plan.json`` and ``sweep_status.json``
+    naming the table (``table``: its number, ``spec``: its spec file)."""
+    return run_jobs(jobs, sweep_dir, launcher, parallel, threads, launcher_overrides, dry_run, out,
+                    about={"table": spec.number, "spec": str(spec.path)})
+
+
+def run_jobs(
+    jobs: Sequence[SweepJob],
+    sweep_dir: Path,
+    launcher: str = "basic",
+    parallel: int = 1,
+    threads: int | None = None,
+    launcher_overrides: Sequence[str] = (),
+    dry_run: bool = False,
+    out: TextIO | None = None,
+    about: Mapping[str, Any] | None = None,
+    cwd: str | os.PathLike[str] | None = None,
+    env: Mapping[str, str] | None = None,
+    on_result: Callable[[SweepJob, JobResult], None] | None = None,
+    poll_s: float = 10.0,
+) -> list[JobResult]:
+    """Runs the unfinished ``jobs`` through ``launcher`` and returns every job's outcome, in the jobs' order.
 
     Stale folders are moved aside first; finished jobs are skipped. Writes ``<sweep_dir>/plan.json`` and
     ``<sweep_dir>/sweep_status.json`` (also before the launch, every job ``pending``). ``dry_run``: prints
     each job's status and command, and the launcher's command; changes nothing.
 
     Args:
-        jobs: from :func:`plan_sweep`.
-        sweep_dir: the sweep folder the jobs' run folders are in.
-        spec: their table spec.
+        jobs: from :func:`plan_sweep` or :func:`plan_jobs`; their run folders may lie anywhere.
+        sweep_dir: the sweep's folder: its plan, status, lock and Hydra folders (``.hydra_jobs``).
         launcher: one of :data:`LAUNCHERS`.
         parallel: jobs at once (joblib's ``n_jobs``; see :func:`launcher_command`).
         threads: torch threads per job; default the cores over the jobs that run at once.
         launcher_overrides: ``KEY=VALUE`` settings of the launcher (``hydra.launcher.KEY``).
         dry_run: only print.
         out: where a dry run prints (default stdout).
+        about: what the jobs are, written into ``plan.json`` and ``sweep_status.json`` (a table's number and
+            spec, a script's name and budget, ...).
+        cwd: the working folder of the launcher and the training processes (default this process's).
+        env: variables added to the environment of the launcher (and so of the training processes).
+        on_result: called once per job with its outcome as soon as it is known: a finished job's before the
+            launch, a job that ran when its ``sweep_job.json`` has this sweep's exit code (looked at every
+            ``poll_s`` seconds while the launcher runs), the rest (not started, killed) after the launcher
+            ends, once ``sweep_status.json`` is written. A caller records each run as it ends this way.
+        poll_s: seconds between two looks at the running jobs' records (with ``on_result``).
 
     Raises:
         SweepError: another sweep holds the folder, an unknown launcher.
     """
     if launcher not in LAUNCHERS:
         raise SweepError(f"unknown launcher {launcher!r}; launchers: {', '.join(LAUNCHERS)}")
+    about = dict(about or {})
+    cwd = str(cwd or os.getcwd())
     sweep_dir = Path(sweep_dir).absolute()
     context = contextlib.nullcontext() if dry_run else _locked(sweep_dir)
     with context:
@@ -714,10 +859,9 @@ def run_sweep(
         hydra_dir = sweep_dir / HYDRA_JOBS_DIR / plan_id
         plan_path = sweep_dir / PLAN_FILE
         plan = {
-            "schema": 1, "plan_id": plan_id, "table": spec.number, "spec": str(spec.path),
-            "sweep_dir": str(sweep_dir),
+            "schema": 1, "plan_id": plan_id, **about, "sweep_dir": str(sweep_dir),
             "commit": commit, "launcher": launcher, "parallel": parallel_jobs(launcher, parallel, len(to_run)),
-            "threads": threads, "cwd": os.getcwd(), "created_utc": _utc(), "jobs": entries,
+            "threads": threads, "cwd": cwd, "created_utc": _utc(), "jobs": entries,
         }
         command = (launcher_command(plan_path, to_run, launcher, parallel, hydra_dir, launcher_overrides)
                    if to_run else None)
@@ -732,18 +876,43 @@ def run_sweep(
         _write_json(plan_path, plan)
         pending = [JobResult(e["row"], e["seed"], e["run_dir"], e["before"],
                              "pending" if e["index"] in to_run else "skipped") for e in entries]
-        _write_json(sweep_dir / STATUS_FILE, _status_document(plan, pending, finished=False))
+        _write_json(sweep_dir / STATUS_FILE, _status_document(plan, pending, False, about))
         launcher_code = None
+        reported: set[int] = set()
+
+        def report(final: bool) -> None:
+            """Calls on_result for the jobs whose outcome is known now (every job when ``final``)."""
+            for entry in entries if on_result is not None else ():
+                index = entry["index"]
+                if index in reported or (index in to_run and not final and not _ended(plan, entry)):
+                    continue
+                reported.add(index)
+                on_result(jobs[index], _result(plan, entry, set(to_run), launcher_code, hydra_dir))
+
+        report(final=False)  # the finished jobs, skipped
         if command:
             log.info("%d of %d jobs to run (%s launcher): %s", len(to_run), len(entries), launcher,
                      shlex.join(command))
             sys.stdout.flush()
+            # the sweep starts no threads, so preexec_fn is safe here
+            process = subprocess.Popen(command, cwd=cwd, env={**os.environ, **(env or {})},
+                                       preexec_fn=die_with_parent)  # noqa: PLW1509
             try:
-                launcher_code = subprocess.run(command, cwd=os.getcwd(), check=False,
-                                               preexec_fn=die_with_parent).returncode
+                while launcher_code is None:
+                    try:
+                        launcher_code = process.wait(timeout=poll_s)
+                    except subprocess.TimeoutExpired:
+                        report(final=False)
             except KeyboardInterrupt:  # record what ended; the rest resumes when the sweep is run again
                 log.warning("interrupted: run the same command again to continue")
+                process.kill()
+                process.wait()
                 launcher_code = 130
+            except BaseException:  # on_result failed: the launcher does not go on unwatched
+                process.kill()
+                process.wait()
+                raise
         results = _collect(plan, set(to_run), launcher_code, hydra_dir)
-        _write_json(sweep_dir / STATUS_FILE, _status_document(plan, results, finished=True))
+        _write_json(sweep_dir / STATUS_FILE, _status_document(plan, results, True, about))
+        report(final=True)
         return results

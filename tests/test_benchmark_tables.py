@@ -4,10 +4,7 @@ from __future__ import annotations
 
 import importlib.util
 import json
-import os
-import subprocess
 import sys
-import time
 from pathlib import Path
 from types import ModuleType
 from typing import Any
@@ -125,6 +122,155 @@ def test_a_retrained_run_drops_its_stale_fine_chance_record(
     assert kept == {("strict_ds", 0): 0.2, ("strict_ds+fine_chance", 1): 0.03}
 
 
+def test_train_matchers_jobs_are_sweep_jobs_of_model_presets_in_its_run_folders(
+    train_matchers: ModuleType, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from dmm_align import sweep
+
+    monkeypatch.setattr(train_matchers, "RUNS_ROOT", tmp_path / "runs")
+    jobs = train_matchers.plan_runs("synthetic", "smoke_train", [("strict_ds", 0), ("chance", 0), ("strict_ds", 1)],
+                                    ["trainer.max_steps=3"])
+    assert all(isinstance(job, sweep.SweepJob) and job.group == "model" for job in jobs)
+    assert [(job.row, job.seed) for job in jobs] == [("strict_ds", 0), ("chance", 0), ("strict_ds", 1)]
+    for job in jobs:
+        assert job.run_dir == train_matchers.training_run_dir("synthetic", "smoke_train", job.row, job.seed,
+                                                              tmp_path / "runs")
+        assert job.overrides == (
+            "data=synthetic", "experiment=smoke_train", "logger=csv", "trainer.enable_progress_bar=false",
+            "data.progress=false", "trainer.max_steps=3", f"model={job.row}", f"seed={job.seed}",
+            f"hydra.run.dir={job.run_dir}")
+        # the exact process: `dmm-align train` with these overrides (the display switches are there already)
+        command = sweep.train_command(job)
+        assert command[command.index("train") + 1:] == list(job.overrides)
+    assert jobs[0].run_dir == tmp_path / "runs" / "synthetic" / "smoke_train" / "strict_ds-s0"
+    assert train_matchers.sweep_dir_of("synthetic", "smoke_train") == tmp_path / "runs" / "synthetic" / "smoke_train"
+    config = sweep.job_config(jobs[0])
+    assert config["model"]["name"] == "strict_ds" and config["trainer"]["max_steps"] == 3 and config["seed"] == 0
+    for override in ("seed=3", "model=chance", "hydra.run.dir=x"):
+        with pytest.raises(sweep.SweepError, match="sets .* per job"):
+            train_matchers.plan_runs("synthetic", "smoke_train", [("strict_ds", 0)], [override])
+
+
+_METRICS = {"schema": 1, "split": "test", "pose_source": "ransac", "thresholds": {}, "per_scene": {},
+            "overall": {"IR": 0.5, "FMR": 0.25, "RR": 0.75, "PIR": 0.125}, "num_pairs": 3, "num_failed": 0}
+
+
+def test_train_matchers_trains_through_the_sweep_and_a_second_call_skips_what_finished(
+    train_matchers: ModuleType, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """main() end to end, each training a stand-in process that writes a finished run's files: the sweep
+    launches it (basic launcher), the records are made from the run folder and its sweep_job.json; a second
+    call trains nothing; a finished run left unrecorded is recorded without training; an unrecorded run folder
+    from before the sweep (no sweep_job.json) is moved aside and trained anew; a recorded one is left alone."""
+    from dmm_align import sweep
+
+    for name in ("RECORDS", "README", "RUNS_ROOT"):  # main() moves them under --out; restored afterwards
+        monkeypatch.setattr(train_matchers, name, getattr(train_matchers, name))
+    metrics = tmp_path / "metrics.json"
+    metrics.write_text(json.dumps(_METRICS))
+
+    def stand_in(job: Any) -> list[str]:
+        script = (
+            "import pathlib, shutil, sys\n"
+            f"run = pathlib.Path({str(job.run_dir)!r})\n"
+            "(run / 'config.yaml').write_text('trainer:\\n  max_steps: 7\\n')\n"
+            f"for name in ('metrics.json', 'metrics_val.json'): shutil.copy({str(metrics)!r}, run / name)\n"
+            "print('trained', *sys.argv[1:])\n"
+        )
+        return [sys.executable, "-c", script, "train", *job.overrides]
+
+    monkeypatch.setattr(sweep, "train_command", stand_in)
+    out = tmp_path / "out"
+    argv = ["--dataset", "synthetic", "--budget", "smoke_train", "--presets", "strict_ds", "chance", "--seeds", "0",
+            "--jobs", "1", "--no-fine-chance", "--out", str(out), "--allow-dirty"]
+    budget_dir = out / "runs" / "synthetic" / "smoke_train"
+    strict, chance = budget_dir / "strict_ds-s0", budget_dir / "chance-s0"
+
+    def records() -> list[dict[str, Any]]:
+        return json.loads((out / "train_records.json").read_text())
+
+    def launches(run_dir: Path) -> int:
+        return (run_dir / "sweep.log").read_text().count("trained train data=synthetic")
+
+    assert train_matchers.main(argv) == 0
+    first = records()
+    assert sorted((r["preset"], r["split"]) for r in first) == [
+        ("chance", "test"), ("chance", "val"), ("strict_ds", "test"), ("strict_ds", "val")]
+    job_record = json.loads((strict / "sweep_job.json").read_text())
+    test = next(r for r in first if (r["preset"], r["split"]) == ("strict_ds", "test"))
+    assert test["run_dir"] == str(strict) and test["steps"] == 7 and test["IR"] == 0.5 and test["num_pairs"] == 3
+    assert test["command"] == "train " + " ".join(job_record["overrides"])
+    assert test["command"].startswith("train data=synthetic experiment=smoke_train logger=csv ")
+    assert test["wall_s"] == job_record["total_wall_s"] and len(job_record["attempts"]) == 1
+    assert test["git_commit"] == train_matchers.git_commit()
+    status = json.loads((budget_dir / "sweep_status.json").read_text())
+    assert status["script"] == "benchmarks/train_matchers.py" and status["launcher"] == "basic"
+    assert [(j["row"], j["status"]) for j in status["jobs"]] == [("strict_ds", "done"), ("chance", "done")]
+    assert "| strict_ds |" in (out / "README.md").read_text()
+    assert launches(strict) == launches(chance) == 1
+
+    # again: every run is recorded, none is planned
+    capsys.readouterr()
+    assert train_matchers.main(argv) == 0
+    assert "0 run(s) to do" in capsys.readouterr().out
+    assert records() == first and json.loads((budget_dir / "sweep_status.json").read_text()) == status
+
+    # the records lost (a script killed after its runs finished): the sweep skips the finished runs, the
+    # script records them from their folders
+    (out / "train_records.json").unlink()
+    assert train_matchers.main(argv) == 0
+    assert launches(strict) == launches(chance) == 1
+    assert [j["before"] for j in json.loads((budget_dir / "sweep_status.json").read_text())["jobs"]] == [
+        "finished", "finished"]
+    assert sorted(records(), key=train_matchers._key) == sorted(first, key=train_matchers._key)
+
+    # a recorded run folder without sweep_job.json (trained before the script used the sweep): left alone
+    (chance / "sweep_job.json").unlink()
+    assert train_matchers.main(argv) == 0
+    assert chance.is_dir() and not list(budget_dir.glob("chance-s0.stale-*"))
+
+    # the same folder not recorded: said, moved aside (kept) and trained anew
+    (out / "train_records.json").write_text(json.dumps([r for r in first if r["preset"] != "chance"]))
+    capsys.readouterr()
+    assert train_matchers.main(argv) == 0
+    said = capsys.readouterr().out
+    assert f"{chance} has no sweep_job.json" in said and "moved aside to chance-s0.stale-" in said
+    (moved,) = budget_dir.glob("chance-s0.stale-*")
+    assert (moved / "metrics.json").is_file() and launches(moved) == 1
+    assert launches(chance) == 1 and (chance / "sweep_job.json").is_file()
+    assert len(records()) == 4 and launches(strict) == 1
+
+
+def test_the_fine_chance_of_a_trained_run_is_recorded_from_its_evaluations(
+    train_matchers: ModuleType, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """fine_chance_one with a stand-in for `dmm-align eval`: one process per split (run as the sweep runs
+    its processes), each logged to benchmark.log, recorded as <preset>+fine_chance; no checkpoint, no record."""
+    monkeypatch.setattr(train_matchers, "RUNS_ROOT", tmp_path / "runs")
+    monkeypatch.setattr(train_matchers, "_launch_commit", lambda allow_dirty, what: "abc1234")
+    metrics = tmp_path / "metrics.json"
+    metrics.write_text(json.dumps(_METRICS))
+
+    def stand_in(dataset: str, budget: str, preset: str, seed: int, split: str, checkpoint: Path,
+                 out_dir: Path) -> list[str]:
+        name = "metrics.json" if split == "test" else "metrics_val.json"
+        script = (f"import os, pathlib, shutil; pathlib.Path({str(out_dir)!r}).mkdir(parents=True, exist_ok=True); "
+                  f"shutil.copy({str(metrics)!r}, pathlib.Path({str(out_dir)!r}, {name!r})); "
+                  "print('threads', os.environ['OMP_NUM_THREADS'], os.environ['WANDB_MODE'])")
+        return [sys.executable, "-c", script, "eval", f"split={split}", f"model={preset}"]
+
+    monkeypatch.setattr(train_matchers, "fine_chance_command", stand_in)
+    run_dir = train_matchers.training_run_dir("synthetic", "b", "strict_ds", 0, tmp_path / "runs")
+    assert train_matchers.fine_chance_one("synthetic", "b", "strict_ds", 0, 7, threads=2) == []  # no checkpoint
+    (run_dir / "checkpoints").mkdir(parents=True)
+    (run_dir / "checkpoints" / "last.ckpt").write_bytes(b"weights")
+    val, test = train_matchers.fine_chance_one("synthetic", "b", "strict_ds", 0, 7, threads=2)
+    assert (val["split"], test["split"]) == ("val", "test") and test["preset"] == "strict_ds+fine_chance"
+    assert test["command"] == "eval split=test model=strict_ds" and test["steps"] == 7 and test["IR"] == 0.5
+    assert test["git_commit"] == "abc1234" and test["run_dir"] == str(run_dir / "fine_chance" / "test")
+    assert "threads 2 offline" in (run_dir / "fine_chance" / "test" / "benchmark.log").read_text()
+
+
 def test_a_commit_is_dirty_for_changed_code_but_not_for_changed_records(train_matchers, tmp_path: Path) -> None:
     import subprocess
 
@@ -163,24 +309,6 @@ def test_loss_balance_names_initialization_and_trained_records_apart(tmp_path: P
         module.trained_checkpoint("redkitchen", "no_such_budget", "partial_ds", 7)
 
 
-def test_a_resumed_run_counts_each_killed_attempt_up_to_its_last_checkpoint(
-    train_matchers: ModuleType, tmp_path: Path
-) -> None:
-    checkpoint = tmp_path / "checkpoints" / "last.ckpt"
-    assert train_matchers.begin_attempt(tmp_path, now=1000.0) == 0  # a fresh run
-    checkpoint.parent.mkdir()
-    checkpoint.write_text("")
-    os.utime(checkpoint, (1060.0, 1060.0))
-    # killed after its checkpoint at 1060 s; the second attempt resumes from that checkpoint
-    assert train_matchers.begin_attempt(tmp_path, now=1200.0) == 60.0
-    # killed again before it saved one: it counts nothing, its steps are trained again
-    assert train_matchers.begin_attempt(tmp_path, now=1300.0) == 60.0
-    assert train_matchers.end_attempt(tmp_path, 500.0) == 3
-    assert [a["counted_s"] for a in json.loads((tmp_path / "attempts.json").read_text())] == [
-        60.0, 0.0, 500.0
-    ]
-
-
 def test_loss_jumps_finds_a_rise_above_the_running_minimum() -> None:
     module = _benchmark_script("loss_jumps")
     falling = [(step, 1.0 - step / 1000) for step in range(0, 600, 20)]
@@ -207,39 +335,6 @@ def test_loss_jumps_stitches_the_attempts_of_a_resumed_run(tmp_path: Path) -> No
     assert module.read_train_curve(tmp_path, "fine") == []
     with pytest.raises(SystemExit, match="no CSV log"):
         module.read_train_curve(tmp_path / "missing", "coarse")
-
-
-def _running(pid: int) -> bool:
-    """Whether process ``pid`` exists and has not exited (a zombie waits only to be reaped)."""
-    try:
-        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
-    except FileNotFoundError:
-        return False
-    return state not in ("Z", "X")
-
-
-@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="the parent-death signal is Linux only")
-def test_a_killed_sweep_stops_its_training_run(tmp_path: Path) -> None:
-    pid_file = tmp_path / "child.pid"
-    sweep = (
-        "import subprocess, sys\n"
-        f"sys.path.insert(0, {str(REPO_ROOT / 'benchmarks')!r})\n"
-        "from train_matchers import die_with_parent\n"
-        "child = subprocess.Popen(['sleep', '60'], preexec_fn=die_with_parent)\n"
-        f"open({str(pid_file)!r}, 'w').write(str(child.pid))\n"
-        "child.wait()\n"
-    )
-    parent = subprocess.Popen([sys.executable, "-c", sweep])
-    deadline = time.monotonic() + 30
-    while not (pid_file.is_file() and pid_file.read_text()) and time.monotonic() < deadline:
-        time.sleep(0.05)
-    child_pid = int(pid_file.read_text())
-    assert _running(child_pid)
-    parent.kill()
-    parent.wait()
-    while _running(child_pid) and time.monotonic() < deadline:
-        time.sleep(0.05)
-    assert not _running(child_pid), f"the run (pid {child_pid}) outlived its killed sweep"
 
 
 def test_refinement_effect_matched_count_and_paired_interval() -> None:

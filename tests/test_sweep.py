@@ -7,6 +7,7 @@ import json
 import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -16,15 +17,19 @@ from dmm_align import sweep
 from dmm_align.cli.main import main
 from dmm_align.paths import REPO_ROOT
 from dmm_align.sweep import (
+    JobResult,
     JobState,
     SweepError,
     SweepJob,
+    begin_attempt,
     code_version,
     inspect_job,
     job_config,
     job_fingerprint,
     job_status,
+    plan_jobs,
     plan_sweep,
+    run_jobs,
     run_sweep,
     set_aside,
     write_job_record,
@@ -76,6 +81,29 @@ def test_unknown_tables_rows_and_overrides_the_sweep_sets_are_clear_errors(tmp_p
                            ("trainer.max_steps=1,2", "sweeps several values")):
         with pytest.raises(SweepError, match=says):
             plan_sweep("table4", [0], [override], tmp_path)
+
+
+def test_jobs_of_another_group_and_run_folders(tmp_path: Path) -> None:
+    """plan_jobs: jobs that select model=<preset> (not ablation=<row>), run folders of the caller's layout."""
+    jobs = plan_jobs([("strict_ds", 0), ("chance", 0), ("strict_ds", 1)], ["data=synthetic"],
+                     lambda row, seed: tmp_path / f"{row}-s{seed}", group="model")
+    assert [(job.row, job.seed, job.group) for job in jobs] == [
+        ("strict_ds", 0, "model"), ("chance", 0, "model"), ("strict_ds", 1, "model")]
+    first = jobs[0]
+    assert first.run_dir == tmp_path / "strict_ds-s0" and first.name == "strict_ds/seed0"
+    assert first.overrides == ("data=synthetic", "model=strict_ds", "seed=0",
+                               f"hydra.run.dir={tmp_path / 'strict_ds-s0'}")
+    assert job_config(first)["model"]["name"] == "strict_ds"
+    # a table's jobs are the same jobs, of the ablation group
+    (row,) = plan_sweep("table4", [0], ["data=synthetic"], tmp_path, rows=["full"])
+    assert row == plan_jobs([("full", 0)], ["data=synthetic"], lambda r, s: tmp_path / r / f"seed{s}")[0]
+    assert row.group == "ablation"
+    with pytest.raises(SweepError, match=r"sets model per job \(one job per model option and seed"):
+        plan_jobs([("strict_ds", 0)], ["model=chance"], lambda r, s: tmp_path, group="model")
+    with pytest.raises(SweepError, match="sets seed per job"):
+        plan_jobs([("strict_ds", 0)], ["seed=2"], lambda r, s: tmp_path, group="model")
+    with pytest.raises(SweepError, match="twice: strict_ds seed 0"):
+        plan_jobs([("strict_ds", 0), ("strict_ds", 0)], [], lambda r, s: tmp_path / r, group="model")
 
 
 def test_the_command_line_help_dry_run_and_errors(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
@@ -194,6 +222,108 @@ def test_a_planned_job_records_its_failure_and_log_tail(tmp_path: Path) -> None:
     assert not (tmp_path / "good" / "seed0" / "error.txt").exists()
 
 
+def test_a_resumed_run_counts_each_killed_attempt_up_to_its_last_checkpoint(tmp_path: Path) -> None:
+    checkpoint = tmp_path / "checkpoints" / "last.ckpt"
+    attempts = begin_attempt([], checkpoint, now=1000.0)  # a fresh run
+    assert attempts == [{"started": 1000.0, "counted_s": None}]
+    checkpoint.parent.mkdir()
+    checkpoint.write_text("")
+    os.utime(checkpoint, (1060.0, 1060.0))
+    # killed after its checkpoint at 1060 s; the second attempt resumes from that checkpoint
+    attempts = begin_attempt(attempts, checkpoint, now=1200.0)
+    # killed again before it saved one: it counts nothing, its steps are trained again
+    attempts = begin_attempt(attempts, checkpoint, now=1300.0)
+    assert [a["counted_s"] for a in attempts] == [60.0, 0.0, None]
+    assert [a["started"] for a in attempts] == [1000.0, 1200.0, 1300.0]
+
+
+def _stand_in_plan(tmp_path: Path, script: str) -> Path:
+    run_dir = tmp_path / "run"
+    plan = {"plan_id": "p2", "commit": "c1", "threads": 1, "parallel": 1, "cwd": str(tmp_path), "jobs": [
+        {"index": 0, "row": "full", "seed": 0, "run_dir": str(run_dir), "overrides": [],
+         "command": [sys.executable, "-c", script], "fingerprint": "f", "before": "resume", "reason": "",
+         "notes": [], "config": {}}]}
+    plan_path = tmp_path / "plan.json"
+    plan_path.write_text(json.dumps(plan))
+    return plan_path
+
+
+def test_a_resumed_planned_job_sums_its_attempts(tmp_path: Path) -> None:
+    """run_planned_job keeps the attempts of its folder's record (same fingerprint and code): the killed one
+    counts up to the checkpoint it saved; total_wall_s adds this attempt's wall once it is done."""
+    run_dir = tmp_path / "run"
+    succeed = f"import pathlib; pathlib.Path({str(run_dir)!r}, 'metrics.json').write_text('{{}}')"
+    plan_path = _stand_in_plan(tmp_path, succeed)
+    (run_dir / "checkpoints").mkdir(parents=True)
+    checkpoint = run_dir / "checkpoints" / "last.ckpt"
+    checkpoint.write_bytes(b"weights")
+    started = time.time() - 500
+    os.utime(checkpoint, (started + 120, started + 120))
+    killed = {"started": started, "counted_s": None}
+    write_job_record(run_dir, {"fingerprint": "f", "commit": code_version(), "attempts": [killed]})
+    assert sweep.run_planned_job(plan_path, 0) == 0
+    record = json.loads((run_dir / "sweep_job.json").read_text())
+    assert [a["counted_s"] for a in record["attempts"]] == [120.0, record["wall_s"]]
+    assert record["total_wall_s"] == pytest.approx(120.0 + record["wall_s"], abs=0.11)
+
+    # a record of another code version is not this run's past: its attempts do not count
+    write_job_record(run_dir, {"fingerprint": "f", "commit": "0000000", "attempts": [killed]})
+    assert sweep.run_planned_job(plan_path, 0) == 0
+    record = json.loads((run_dir / "sweep_job.json").read_text())
+    assert len(record["attempts"]) == 1 and record["total_wall_s"] == record["wall_s"]
+
+    # a failed attempt is not counted yet: the next one counts it up to its checkpoint
+    plan_path = _stand_in_plan(tmp_path, "raise SystemExit('boom')")
+    assert sweep.run_planned_job(plan_path, 0) == 1
+    record = json.loads((run_dir / "sweep_job.json").read_text())
+    assert record["attempts"][-1]["counted_s"] is None and "total_wall_s" not in record
+
+
+def test_run_jobs_reports_each_job_as_it_ends_and_skips_it_next_time(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """run_jobs with jobs of another group in run folders outside the sweep folder: on_result gets every
+    outcome once, the status names what the caller said the jobs are; a second call skips the finished job
+    (reported before any launch) and runs the failed one again."""
+
+    def stand_in(job: SweepJob) -> list[str]:
+        if job.seed == 1:
+            return [sys.executable, "-c", "raise SystemExit('boom')"]
+        script = (f"import pathlib; pathlib.Path({str(job.run_dir)!r}, 'metrics.json')"
+                  f".write_text(pathlib.Path({str(metrics)!r}).read_text())")
+        return [sys.executable, "-c", script]
+
+    metrics = tmp_path / "metrics.json"
+    metrics.write_text(json.dumps({"schema": 1, "split": "test", "pose_source": "ransac", "thresholds": {},
+                                   "overall": {}, "per_scene": {}, "num_pairs": 0, "num_failed": 0}))
+    monkeypatch.setattr(sweep, "train_command", stand_in)
+    monkeypatch.setenv("OMP_NUM_THREADS", "1")
+    jobs = plan_jobs([("strict_ds", 0), ("strict_ds", 1)], ["data=synthetic"],
+                     lambda row, seed: tmp_path / "runs" / f"{row}-s{seed}", group="model")
+    seen: list[tuple[str, int, str]] = []
+
+    def on_result(job: SweepJob, result: JobResult) -> None:
+        assert (job.row, job.seed) == (result.row, result.seed)
+        seen.append((job.row, job.seed, result.status))
+
+    sweep_dir = tmp_path / "sweep"
+    results = run_jobs(jobs, sweep_dir, about={"script": "x.py", "budget": "b"}, cwd=tmp_path,
+                       on_result=on_result, poll_s=0.2)
+    assert [(r.seed, r.status) for r in results] == [(0, "done"), (1, "failed")]
+    assert sorted(seen) == [("strict_ds", 0, "done"), ("strict_ds", 1, "failed")]
+    status = json.loads((sweep_dir / "sweep_status.json").read_text())
+    assert (status["script"], status["budget"]) == ("x.py", "b") and "table" not in status
+    assert json.loads((sweep_dir / "plan.json").read_text())["jobs"][0]["group"] == "model"
+    assert not (sweep_dir / "strict_ds").exists()  # the run folders are the jobs' own
+
+    seen.clear()
+    commit = code_version()
+    monkeypatch.setattr(sweep, "code_version", lambda: commit)
+    results = run_jobs(jobs, sweep_dir, on_result=on_result, poll_s=0.2)
+    assert [(r.seed, r.before, r.status) for r in results] == [(0, "finished", "skipped"), (1, "new", "failed")]
+    assert seen == [("strict_ds", 0, "skipped"), ("strict_ds", 1, "failed")]
+
+
 def test_joblib_runs_jobs_in_parallel_and_a_failure_does_not_stop_the_other(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -216,6 +346,39 @@ def test_joblib_runs_jobs_in_parallel_and_a_failure_does_not_stop_the_other(
     status = json.loads((sweep_dir / "sweep_status.json").read_text())
     assert [job["status"] for job in status["jobs"]] == ["failed", "done"] and status["launcher"] == "joblib"
     assert f"threads {max(1, sweep.available_cores() // 2)}" in (jobs[1].run_dir / "sweep.log").read_text()
+
+
+def _running(pid: int) -> bool:
+    """Whether process ``pid`` exists and has not exited (a zombie waits only to be reaped)."""
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except FileNotFoundError:
+        return False
+    return state not in ("Z", "X")
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="the parent-death signal is Linux only")
+def test_a_killed_sweep_stops_its_training_run(tmp_path: Path) -> None:
+    pid_file = tmp_path / "child.pid"
+    script = (
+        "import subprocess, sys\n"
+        "from dmm_align.sweep import die_with_parent\n"
+        "child = subprocess.Popen(['sleep', '60'], preexec_fn=die_with_parent)\n"
+        f"open({str(pid_file)!r}, 'w').write(str(child.pid))\n"
+        "child.wait()\n"
+    )
+    parent = subprocess.Popen([sys.executable, "-c", script])
+    deadline = time.monotonic() + 30
+    while not (pid_file.is_file() and pid_file.read_text()) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    child_pid = int(pid_file.read_text())
+    assert _running(child_pid)
+    parent.kill()
+    parent.wait()
+    while _running(child_pid) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert not _running(child_pid), f"the run (pid {child_pid}) outlived its killed sweep"
+
 
 
 # ----------------------------------------------------------------------------------------------------------
