@@ -1,7 +1,7 @@
 """The ablation presets (``ablations/ablation/<row>.yaml``): each composes, switches exactly the axes of its
 row in ../shared/notes/method.md ("What each ablation row switches"), builds at tiny scale and takes one
-training-mode forward step with the loss terms of its stages; the rows of Tables 3 and 6 also take two
-optimizer steps (marked slow)."""
+training-mode forward step with the loss terms of its stages, and (marked slow) trains two optimizer steps on
+the synthetic benchmark."""
 
 from __future__ import annotations
 
@@ -109,27 +109,40 @@ def test_a_preset_builds_and_steps_with_its_stages_losses(row: str) -> None:
     assert ("sigma" in terms) == (axes["hinge"] == FULL_AXES["hinge"])
 
 
-CLOSED_LOOP_ROWS = ["full", "t3_diffusion_only", "t3_distillation_only", "t3_coexistence", "t6_depth_binary",
-                    "t6_depth_reproj_soft", "t6_bundle_soft"]
+
+@pytest.fixture(scope="module")
+def synthetic_batches() -> list:
+    """Two training batches of the synthetic benchmark at the tiny scale (generated into the data cache on
+    first use), shared by every preset."""
+    from hydra.utils import instantiate
+
+    cfg = compose("train", ["ablation=full", "data=synthetic", "experiment=smoke_train", *BASE])
+    datamodule = instantiate(cfg.data, _convert_="partial")
+    datamodule.setup("fit")
+    loader = iter(datamodule.train_dataloader())
+    return [next(loader), next(loader)]
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("row", CLOSED_LOOP_ROWS)
-def test_a_table3_or_6_row_trains_a_few_steps(row: str) -> None:
-    """Two Adam steps on one batch, every warm-up over: the loss stays finite, and each trainable stage of the
-    row moves (the teacher too, where there is one); the distillation term is on from the first step."""
-    warmups = ["model.hinge.pose_warmup_steps=0"]
-    if _axes(_config(row))["teacher"] != M + "identity.NoTeacher":
+@pytest.mark.parametrize("row", sorted(ablation_presets()))
+def test_a_preset_trains_two_steps_on_the_synthetic_benchmark(row: str, synthetic_batches: list) -> None:
+    """Two Adam steps on two synthetic training batches, every warm-up over: the loss stays finite, each
+    trainable stage of the row moves (the teacher too, where there is one), and the distillation term is on
+    from the first step exactly where the row has a teacher."""
+    axes = _axes(_config(row))
+    warmups = []
+    if axes["hinge"] != M + "identity.NoHinge":
+        warmups.append("model.hinge.pose_warmup_steps=0")
+    if axes["teacher"] != M + "identity.NoTeacher":
         warmups.append("model.teacher.warmup_steps=0")
-    cfg = compose("train", [f"ablation={row}", *BASE, *warmups])
+    cfg = compose("train", [f"ablation={row}", "data=synthetic", "experiment=smoke_train", *BASE, *warmups])
     torch.manual_seed(0)
     model = build_model(cfg).train()
     optimizer = torch.optim.Adam(model.parameters(), lr=1e-3)
-    stages = [name for name in ("image_backbone", "coarse", "refinement", "hinge", "teacher")
+    stages = [name for name in ("image_backbone", "point_backbone", "coarse", "refinement", "hinge", "teacher")
               if any(True for _ in getattr(model, name).parameters())]
     before = {name: [p.detach().clone() for p in getattr(model, name).parameters()] for name in stages}
-    batch = two_plane_batch()
-    for _ in range(2):
+    for batch in synthetic_batches:
         output = model.model_step(batch, "train")
         assert math.isfinite(float(output.loss.detach()))
         assert ("distill" in output.loss_terms) == ("model.teacher.warmup_steps=0" in warmups)
