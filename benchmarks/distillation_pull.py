@@ -71,6 +71,7 @@ def measure(ckpt: Path, batches: int) -> dict[str, Any]:
     datamodule.setup("fit")
     model.train()
     params = {name: [p for p in getattr(model, name).parameters() if p.requires_grad] for name in STAGES}
+    params = {name: stage_params for name, stage_params in params.items() if stage_params}  # a stage may be absent
     norms: dict[str, dict[str, list[float]]] = {}
     cosines: list[float] = []
     loader = iter(datamodule.train_dataloader())
