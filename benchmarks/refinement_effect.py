@@ -322,6 +322,27 @@ def _main_table(records: list[dict[str, Any]]) -> str:
     return markdown_table(headers, rows)
 
 
+def mutual_comparison(records: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Per group (dataset, preset) of main records that ran ``--mutual``: ``on_mutual`` minus ``off_mutual``
+    (the refinement with the mutual check on both sides, so that the duplicates' share is the same), RR and
+    IR with their paired intervals over the group's checkpoints."""
+    groups: dict[tuple[str, str], list[dict[str, Any]]] = {}
+    for record in records:
+        if record_kind(record) == "main" and {"off_mutual", "on_mutual"} <= set(record["variants"]):
+            groups.setdefault((record["dataset"], record["preset"]), []).append(record)
+    return [{"dataset": dataset, "preset": preset, "seeds": sorted(m["seed"] for m in members),
+             "pairs": sum(m["num_pairs"] for m in members),
+             **{metric: paired_difference([(_values(m, "off_mutual", metric), _values(m, "on_mutual", metric))
+                                           for m in members]) for metric in ("RR", "IR")}}
+            for (dataset, preset), members in sorted(groups.items())]
+
+
+def _mutual_table(records: list[dict[str, Any]]) -> str:
+    rows = [[r["dataset"], r["preset"], "/".join(map(str, r["seeds"])), str(r["pairs"]), _cell(r["RR"], 100, 1),
+             _cell(r["IR"], 100, 1)] for r in mutual_comparison(records)]
+    return markdown_table(["dataset", "preset", "seeds", "pairs", "RR % (off_mutual -> on_mutual)", "IR %"], rows)
+
+
 def _grid_table(record: dict[str, Any]) -> str:
     """One checkpoint's grid: a row per start, a column per step count; each cell IR / RR (%) and the share
     of matches shared with off."""
@@ -365,6 +386,10 @@ def write_markdown(records: list[dict[str, Any]], path: Path | None = None) -> N
         _main_table(records),
         "",
     ]
+    if mutual_comparison(records):
+        text += ["## The refinement with the mutual check on both sides", "",
+                 "`on_mutual` against `off_mutual` (not against `off`): what the refinement adds once both keep "
+                 "each point once per patch pair.", "", _mutual_table(records), ""]
     grids = [r for r in records if record_kind(r) == "grid"]
     if grids:
         text += ["## Start timestep x DDIM steps", "",
@@ -380,7 +405,9 @@ def write_markdown(records: list[dict[str, Any]], path: Path | None = None) -> N
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("checkpoints", nargs="+", type=Path)
+    parser.add_argument("checkpoints", nargs="*", type=Path)
+    parser.add_argument("--markdown-only", action="store_true",
+                        help="rewrite refinement_effect.md from the records in refinement_effect.json, measuring nothing")
     parser.add_argument("--max-pairs", type=int, default=None, help="test pairs per checkpoint (default: all)")
     parser.add_argument("--ransac-iterations", type=int, default=50000, help="the protocol pose's RANSAC iterations")
     parser.add_argument("--grid", action="store_true",
@@ -396,7 +423,15 @@ def main(argv: list[str] | None = None) -> int:
     add_allow_dirty(parser, "--out DIR")
     args = parser.parse_args(argv)
     out = args.out / RESULTS.name
-    commit = require_committed_code(args.allow_dirty, [out.with_suffix(".json")], "--out DIR")
+    commit = require_committed_code(args.allow_dirty, [out.with_suffix(".json"), out.with_suffix(".md")], "--out DIR")
+    if args.markdown_only:
+        if not out.with_suffix(".json").is_file():
+            parser.error(f"{out.with_suffix('.json')}: no records to write tables from")
+        write_markdown(json.loads(out.with_suffix(".json").read_text()), out.with_suffix(".md"))
+        print(f"wrote {out.with_suffix('.md')}")
+        return 0
+    if not args.checkpoints:
+        parser.error("give at least one checkpoint (or --markdown-only)")
     for override in args.overrides:
         if not override.startswith("data.") or "=" not in override:
             parser.error(f"--set {override!r}: expected data.KEY=VALUE")

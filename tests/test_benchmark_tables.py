@@ -421,3 +421,17 @@ def test_efficiency_report_puts_both_checkpoints_side_by_side() -> None:
     assert "| parameters, teacher | 7 | 0 |" in text and "parameters, hinge" not in text  # empty stages left out
     assert "| stage coarse (ms, CPU) | 80.0 | 80.0 |" in text and "stage refine" not in text
     assert "| stage teacher (ms, CPU) | 0.0 | 0.0 |" in text  # kept: it shows the teacher never runs
+
+
+def test_refinement_effect_compares_the_mutual_variants_with_each_other() -> None:
+    module = _benchmark_script("refinement_effect")
+
+    def variant(rr: list[float]) -> dict[str, Any]:
+        return {"pairs": [{"RR": r, "IR": 0.1} for r in rr]}
+
+    record = {"kind": "main", "dataset": "d", "preset": "p", "seed": 0, "num_pairs": 4,
+              "variants": {"off": variant([0, 0, 0, 0]), "off_mutual": variant([0, 1, 0, 0]),
+                           "on_mutual": variant([1, 1, 1, 0])}}
+    (row,) = module.mutual_comparison([record, {**record, "variants": {"off": variant([0])}}])
+    assert row["pairs"] == 4 and row["RR"]["delta"] == pytest.approx(0.5) and row["IR"]["delta"] == pytest.approx(0.0)
+    assert "| d | p | 0 | 4 | 25.0 -> 75.0 (+50.0 [" in module._mutual_table([record])
