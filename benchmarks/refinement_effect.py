@@ -33,6 +33,7 @@ checkpoint path) and rewrites ``refinement_effect.md``.
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import time
 from dataclasses import dataclass
