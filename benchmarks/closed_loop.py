@@ -35,6 +35,7 @@ from typing import Any
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import ROOT, add_allow_dirty, markdown_table, require_committed_code, write_json
 from compare import CompareError, compare, load_run
+from table5 import _cell  # 'mean +- std (each seed)', as Table 5's
 
 from dmm_align.tables import TableSpec, load_table_spec
 
@@ -132,16 +133,6 @@ def table(spec: TableSpec, sweep_dirs: list[Path]) -> dict[str, Any]:
             entry["vs_full"] = vs_reference(result, results[REFERENCE])
         rows.append(entry)
     return {"table": spec.number, "title": spec.title, "sweep_dirs": [str(d) for d in sweep_dirs], "rows": rows}
-
-
-def _cell(values: list[float | None]) -> str:
-    present = [v for v in values if v is not None]
-    if not present:
-        return "-"
-    each = " / ".join("-" if v is None else f"{100 * v:.1f}" for v in values)
-    if len(present) == 1:
-        return f"{100 * present[0]:.1f} ({each})"
-    return f"{100 * statistics.mean(present):.1f} +- {100 * statistics.stdev(present):.1f} ({each})"
 
 
 def _difference(row: dict[str, Any], metric: str) -> str:
