@@ -254,10 +254,11 @@ def test_fully_padded_patch(name: str) -> None:
 @pytest.mark.parametrize("name", list(SINKHORN))
 def test_gradcheck(name: str) -> None:
     torch.manual_seed(5)
+    # 15 iterations are far from converged: the unrolled gradient is the derivative of what runs
     formulation = {
-        "strict": lambda: StrictDS(iterations=15),
+        "strict": lambda: StrictDS(iterations=15, gradient="unrolled"),
         "partial": lambda: PartialDS(iterations=15),
-        "dustbin": lambda: PartialDSDustbin(iterations=15, init_alpha=0.5),
+        "dustbin": lambda: PartialDSDustbin(iterations=15, init_alpha=0.5, gradient="unrolled"),
     }[name]().double()
     row_mask = torch.tensor([[True, True, True, True, False], [True, True, True, False, False]])
     col_mask = torch.tensor([[True, True, True, False], [True, True, False, False]])
@@ -274,6 +275,53 @@ def test_gradcheck(name: str) -> None:
         return out.weights, finite, formulation.loss(out, gt_col, gt_row)
 
     assert torch.autograd.gradcheck(run, (scores, alpha), eps=1e-6, atol=1e-5)
+
+
+IMPLICIT = {
+    "strict": lambda gradient, iterations: StrictDS(iterations=iterations, gradient=gradient),
+    "dustbin": lambda gradient, iterations: PartialDSDustbin(iterations=iterations, gradient=gradient),
+}
+
+
+@pytest.mark.parametrize("name", list(IMPLICIT))
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_implicit_gradient_is_the_unrolled_one_once_converged(name: str, dtype: torch.dtype) -> None:
+    row_mask, col_mask = _masks(5, 9, 7, seed=3)
+    scores = 2.0 * torch.randn(5, 9, 7, dtype=dtype, generator=torch.Generator().manual_seed(3))
+    upstream = torch.randn(5, 10, 8, dtype=dtype, generator=torch.Generator().manual_seed(4))
+    outputs, gradients = [], []
+    for gradient in ("unrolled", "implicit"):
+        formulation = IMPLICIT[name](gradient, 300).to(dtype)
+        x = scores.clone().requires_grad_(True)
+        log_assignment = formulation(x, row_mask, col_mask).log_assignment
+        loss = torch.where(torch.isfinite(log_assignment), log_assignment * upstream, 0.0).sum()
+        gradients.append(torch.autograd.grad(loss, [x, *formulation.parameters()]))
+        outputs.append(log_assignment)
+    assert torch.equal(outputs[0], outputs[1])  # the same iterations forward
+    tolerance = 1e-5 if dtype == torch.float32 else 1e-10
+    for unrolled, implicit in zip(*gradients):
+        assert torch.isfinite(implicit).all()
+        assert (unrolled - implicit).norm() <= tolerance * unrolled.norm()
+
+
+def test_implicit_gradient_passes_gradcheck_on_a_converged_plan() -> None:
+    row_mask = torch.tensor([[True, True, True, True, False], [True, True, True, False, False]])
+    col_mask = torch.tensor([[True, True, True, False], [True, True, False, False]])
+    formulation = PartialDSDustbin(iterations=400, init_alpha=0.5, gradient="implicit").double()
+    scores = torch.randn(2, 5, 4, dtype=torch.float64, generator=torch.Generator().manual_seed(5))
+
+    def run(scores: torch.Tensor) -> torch.Tensor:
+        log_assignment = formulation(scores, row_mask, col_mask).log_assignment
+        return torch.where(torch.isfinite(log_assignment), log_assignment, 0.0)
+
+    assert torch.autograd.gradcheck(run, (scores.requires_grad_(True),), eps=1e-6, atol=1e-5)
+
+
+def test_sinkhorn_gradient_setting_is_checked() -> None:
+    with pytest.raises(ValueError, match="gradient must be one of"):
+        StrictDS(gradient="adjoint")
+    with pytest.raises(ValueError, match=r"PartialDS: gradient must be one of \('unrolled',\)"):
+        PartialDS(gradient="implicit")
 
 
 # ----------------------------------------------------------------------------------------------------------

@@ -20,7 +20,7 @@ from dmm_align.models.point import (
     kernel_points,
     radius_neighbors,
 )
-from dmm_align.models.point.ops import neighbor_upper_bound
+from dmm_align.models.point.ops import gather_rows, neighbor_upper_bound
 from dmm_align.registry import AXES
 
 BACKENDS = ["grid", "open3d"]
@@ -313,3 +313,16 @@ def test_kpconv_fpn_on_100k_points_is_bounded() -> None:
     assert all(n.shape[1] == 32 for n in out.pyramid.neighbors)  # the caps bound the memory
     assert torch.isfinite(out.feats_f).all()
     assert elapsed < 60.0
+
+
+def test_gather_rows_is_advanced_indexing_with_the_same_gradient() -> None:
+    torch.manual_seed(0)
+    feats = torch.randn(50, 6, requires_grad=True)
+    indices = torch.randint(0, 50, (30, 7))  # repeated rows: their gradients add up
+    weights = torch.randn(30, 7, 6)
+    gathered = gather_rows(feats, indices)
+    assert torch.equal(gathered, feats[indices])
+    (grad_select,) = torch.autograd.grad((gathered * weights).sum(), feats)
+    (grad_index,) = torch.autograd.grad((feats[indices] * weights).sum(), feats)
+    torch.testing.assert_close(grad_select, grad_index, rtol=1e-5, atol=1e-6)
+    assert gather_rows(feats, torch.zeros(0, 3, dtype=torch.long)).shape == (0, 3, 6)

@@ -48,6 +48,8 @@ __all__ = [
     "extract_matches",
     "topk_candidates",
     "log_sinkhorn",
+    "log_sinkhorn_implicit",
+    "SINKHORN_GRADIENTS",
     "log_partial_sinkhorn",
     "unmatched_log_mass",
     "log1mexp",
@@ -207,6 +209,88 @@ def log_sinkhorn(log_kernel: Tensor, log_mu: Tensor, log_nu: Tensor, iterations:
         log_u = log_mu - torch.logsumexp(log_kernel + log_v[:, None, :], dim=2)
         log_v = log_nu - torch.logsumexp(log_kernel + log_u[:, :, None], dim=1)
     return log_kernel + log_u[:, :, None] + log_v[:, None, :]
+
+
+class _ImplicitLogSinkhorn(torch.autograd.Function):
+    """:func:`log_sinkhorn`'s iterations without a graph; the gradient through the converged plan's optimality
+    conditions instead of through the unrolled iterations (see :func:`log_sinkhorn_implicit`)."""
+
+    @staticmethod
+    def forward(ctx, log_kernel: Tensor, log_mu: Tensor, log_nu: Tensor, iterations: int) -> Tensor:
+        log_plan = log_sinkhorn(log_kernel, log_mu, log_nu, iterations)
+        ctx.save_for_backward(log_plan, log_mu, log_nu)
+        return log_plan
+
+    @staticmethod
+    def backward(ctx, grad_plan: Tensor) -> tuple[Tensor, None, None, None]:
+        log_plan, log_mu, log_nu = ctx.saved_tensors
+        return _implicit_kernel_gradient(log_plan, log_mu, log_nu, grad_plan), None, None, None
+
+
+def _implicit_kernel_gradient(log_plan: Tensor, log_mu: Tensor, log_nu: Tensor, grad_plan: Tensor) -> Tensor:
+    """dL/d log_kernel of ``log_plan = log_kernel + u 1^T + 1 v^T`` with (u, v) fixed by the plan's marginals.
+
+    Differentiating the marginal conditions gives ``H [du; dv] = -[rowsum(P dC); colsum(P dC)]`` with
+    ``H = [[diag(r), P], [P^T, diag(c)]]`` (r, c: the plan's row and column sums), so with ``H [a; b] =
+    [G 1; G^T 1]`` (G = dL/d log_plan) the gradient is ``G - P * (a 1^T + 1 b^T)``. H is singular along
+    (1, -1) over the real rows and columns, which G's row and column sums are orthogonal to (both sum to
+    sum G); adding that direction's projector makes H invertible without changing the solution. Padding
+    rows and columns (marginal at :func:`large_negative`) get a unit diagonal and a zero right-hand side.
+
+    Args:
+        log_plan: (P, R, C) log plan.
+        log_mu, log_nu: (P, R), (P, C) log marginals (padding at :func:`large_negative`).
+        grad_plan: (P, R, C) gradient of the loss in the log plan.
+
+    Returns:
+        (P, R, C) gradient in the log kernel.
+    """
+    dtype = torch.promote_types(log_plan.dtype, torch.float64)
+    plan = log_plan.to(dtype).exp()
+    grad = grad_plan.to(dtype)
+    neg = large_negative(log_mu.dtype) / 2
+    real = torch.cat([log_mu > neg, log_nu > neg], dim=1).to(dtype)  # (P, R + C)
+    num_rows = log_mu.shape[1]
+    diagonal = torch.cat([plan.sum(2), plan.sum(1)], dim=1) * real + (1.0 - real)  # (P, R + C)
+    system = torch.diag_embed(diagonal)
+    system[:, :num_rows, num_rows:] = plan * real[:, :num_rows, None] * real[:, None, num_rows:]
+    system[:, num_rows:, :num_rows] = system[:, :num_rows, num_rows:].transpose(1, 2)
+    null = torch.cat([real[:, :num_rows], -real[:, num_rows:]], dim=1)  # (P, R + C)
+    null = null / null.norm(dim=1, keepdim=True).clamp_min(1.0)
+    scale = diagonal.mean(1, keepdim=True)[:, :, None]  # the projector at H's scale keeps it conditioned
+    system = system + scale * null[:, :, None] * null[:, None, :]
+    rhs = torch.cat([grad.sum(2), grad.sum(1)], dim=1) * real  # (P, R + C)
+    dual = torch.linalg.solve(system, rhs[..., None])[..., 0]
+    grad_kernel = grad - plan * (dual[:, :num_rows, None] + dual[:, None, num_rows:])
+    return grad_kernel.to(grad_plan.dtype)
+
+
+def log_sinkhorn_implicit(log_kernel: Tensor, log_mu: Tensor, log_nu: Tensor, iterations: int) -> Tensor:
+    """:func:`log_sinkhorn` with its gradient from the optimality conditions of the converged plan.
+
+    The forward pass is :func:`log_sinkhorn`'s, value for value; it keeps no graph of its iterations, and the
+    backward pass is one batched (R + C) x (R + C) linear solve per patch pair (implicit differentiation,
+    as in Eisenberger et al. 2022 and theseus) instead of the unrolled iterations' reverse pass. The two
+    gradients agree as far as the iterations have converged. The marginals are treated as constants.
+
+    Args:
+        log_kernel: (P, R, C) finite log kernel (padding at :func:`large_negative`).
+        log_mu: (P, R) log row marginals, no gradient.
+        log_nu: (P, C) log column marginals, no gradient.
+        iterations: number of (row, column) normalisation pairs.
+
+    Returns:
+        (P, R, C) log transport plan.
+    """
+    if log_mu.requires_grad or log_nu.requires_grad:
+        raise ValueError("log_sinkhorn_implicit treats the marginals as constants: detach them or use log_sinkhorn")
+    if not (torch.is_grad_enabled() and log_kernel.requires_grad):
+        return log_sinkhorn(log_kernel, log_mu, log_nu, iterations)
+    return _ImplicitLogSinkhorn.apply(log_kernel, log_mu, log_nu, iterations)
+
+
+SINKHORN_GRADIENTS = {"unrolled": log_sinkhorn, "implicit": log_sinkhorn_implicit}
+"""How a balanced Sinkhorn formulation backpropagates: through its unrolled iterations, or implicitly."""
 
 
 def log_partial_sinkhorn(log_kernel: Tensor, log_mass: Tensor, iterations: int) -> tuple[Tensor, Tensor]:
@@ -454,22 +538,33 @@ class _SinkhornFormulation(FineFormulation):
     """Shared arguments of the Sinkhorn formulations.
 
     Args:
-        iterations: number of (row, column) normalisation pairs, unrolled for autograd.
+        iterations: number of (row, column) normalisation pairs.
         temperature: fixed divisor of the scores. Not learned: the scores are already scaled dot products of
             unnormalised features, whose norms the network can learn, so a learned temperature is redundant.
+        gradient: how the balanced Sinkhorn backpropagates (:data:`SINKHORN_GRADIENTS`): ``unrolled``
+            through every iteration, or ``implicit`` through the converged plan (the same forward values).
     """
 
-    def __init__(self, iterations: int = 100, temperature: float = 1.0) -> None:
+    gradients: ClassVar[tuple[str, ...]] = tuple(SINKHORN_GRADIENTS)
+
+    def __init__(self, iterations: int = 100, temperature: float = 1.0, gradient: str = "implicit") -> None:
         super().__init__()
         if iterations < 1:
             raise ValueError(f"iterations must be >= 1, got {iterations}")
         if temperature <= 0:
             raise ValueError(f"temperature must be > 0, got {temperature}")
+        if gradient not in self.gradients:
+            raise ValueError(f"{type(self).__name__}: gradient must be one of {self.gradients}, got {gradient!r}")
         self.iterations = iterations
         self.temperature = temperature
+        self.gradient = gradient
+
+    def _sinkhorn(self, log_kernel: Tensor, log_mu: Tensor, log_nu: Tensor) -> Tensor:
+        """The balanced Sinkhorn of this formulation's gradient setting."""
+        return SINKHORN_GRADIENTS[self.gradient](log_kernel, log_mu, log_nu, self.iterations)
 
     def extra_repr(self) -> str:
-        return f"iterations={self.iterations}, temperature={self.temperature:g}"
+        return f"iterations={self.iterations}, temperature={self.temperature:g}, gradient={self.gradient}"
 
 
 @AXES["formulation"].register("strict_ds")
@@ -495,7 +590,7 @@ class StrictDS(_SinkhornFormulation):
         neg = large_negative(scores.dtype)
         log_mu = torch.where(row_mask, _safe_log(mass / num_rows.clamp_min(1))[:, None], neg)
         log_nu = torch.where(col_mask, _safe_log(mass / num_cols.clamp_min(1))[:, None], neg)
-        log_plan = log_sinkhorn(log_kernel, log_mu, log_nu, self.iterations)
+        log_plan = self._sinkhorn(log_kernel, log_mu, log_nu)
         return _assemble_without_dustbin(log_plan, row_mask, col_mask, scores)
 
     def loss(self, assignment: FineAssignment, gt_col: Tensor, gt_row: Tensor) -> Tensor:
@@ -526,10 +621,16 @@ class PartialDS(_SinkhornFormulation):
         iterations: number of (mass, row, column) steps.
         temperature: fixed divisor of the scores.
         init_mass: initial mass fraction ``s / min(m', n')`` in (0, 1).
+        gradient: ``unrolled`` only.
     """
 
-    def __init__(self, iterations: int = 100, temperature: float = 1.0, init_mass: float = 0.5) -> None:
-        super().__init__(iterations, temperature)
+    # the mass and the clamps of the partial projection have no implicit gradient here
+    gradients: ClassVar[tuple[str, ...]] = ("unrolled",)
+
+    def __init__(
+        self, iterations: int = 100, temperature: float = 1.0, init_mass: float = 0.5, gradient: str = "unrolled"
+    ) -> None:
+        super().__init__(iterations, temperature, gradient)
         if not 0 < init_mass < 1:
             raise ValueError(f"init_mass must be in (0, 1), got {init_mass}")
         self.mass_logit = nn.Parameter(torch.tensor(math.log(init_mass / (1 - init_mass))))
@@ -573,12 +674,15 @@ class PartialDSDustbin(_SinkhornFormulation):
         iterations: number of Sinkhorn iterations.
         init_alpha: initial dustbin score.
         temperature: fixed divisor of the scores (alpha is not divided).
+        gradient: ``unrolled`` or ``implicit`` (see :class:`StrictDS`'s base).
     """
 
     has_dustbin: ClassVar[bool] = True
 
-    def __init__(self, iterations: int = 100, init_alpha: float = 1.0, temperature: float = 1.0) -> None:
-        super().__init__(iterations, temperature)
+    def __init__(
+        self, iterations: int = 100, init_alpha: float = 1.0, temperature: float = 1.0, gradient: str = "implicit"
+    ) -> None:
+        super().__init__(iterations, temperature, gradient)
         self.alpha = nn.Parameter(torch.tensor(float(init_alpha)))
 
     def forward(
@@ -599,7 +703,7 @@ class PartialDSDustbin(_SinkhornFormulation):
         real_nu = torch.where(col_mask, norm[:, None], neg)
         log_mu = torch.cat([real_mu, (_safe_log(num_cols) + norm)[:, None]], dim=1)
         log_nu = torch.cat([real_nu, (_safe_log(num_rows) + norm)[:, None]], dim=1)
-        log_plan = log_sinkhorn(log_kernel, log_mu, log_nu, self.iterations) - norm[:, None, None]
+        log_plan = self._sinkhorn(log_kernel, log_mu, log_nu) - norm[:, None, None]
         return _assemble(
             log_plan[:, :m, :n], log_plan[:, :m, n], log_plan[:, m, :n], log_plan[:, m, n],
             row_mask, col_mask, True, scores,

@@ -20,7 +20,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from dmm_align.models.point.ops import gather_padded, local_maxpool
+from dmm_align.models.point.ops import gather_padded, gather_rows, local_maxpool
 
 __all__ = [
     "kernel_points",
@@ -272,7 +272,8 @@ class KPConv(nn.Module):
         for start in range(0, max(q_points.shape[0], 1), self.chunk_size):
             # (m, K, H) influences, (m,) neighbour counts
             influence, counts = self._influence(q_points, s_points, neighbors, start, cache)
-            neighbor_feats = padded_feats[neighbors[start : start + self.chunk_size]]  # (m, H, C_in)
+            # (m, H, C_in)
+            neighbor_feats = gather_rows(padded_feats, neighbors[start : start + self.chunk_size])
             kernel_feats = torch.bmm(influence.to(s_feats.dtype), neighbor_feats)  # (m, K, C_in)
             out = kernel_feats.reshape(kernel_feats.shape[0], -1) @ weight  # (m, C_out)
             outputs.append(out / counts[:, None].to(out.dtype))

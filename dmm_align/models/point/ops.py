@@ -32,6 +32,7 @@ __all__ = [
     "calibrate_neighbors",
     "build_point_pyramid",
     "gather_padded",
+    "gather_rows",
     "local_maxpool",
     "nearest_upsample",
     "knn_interpolate",
@@ -432,7 +433,24 @@ def gather_padded(feats: Tensor, indices: Tensor, pad_value: float = 0.0) -> Ten
         (M, K, C) gathered rows.
     """
     padded = torch.cat([feats, feats.new_full((1, feats.shape[1]), pad_value)], dim=0)
-    return padded[indices]
+    return gather_rows(padded, indices)
+
+
+def gather_rows(feats: Tensor, indices: Tensor) -> Tensor:
+    """``feats[indices]`` for any index shape, by ``index_select``.
+
+    The same values as advanced indexing, with a faster gradient on CPU: ``index_select`` backpropagates by
+    ``index_add_``, advanced indexing by an accumulating ``index_put_`` that sorts the indices first (2-3x
+    slower for a KPConv's (M, H) neighbour gather).
+
+    Args:
+        feats: (N, C) rows.
+        indices: (...) indices in [0, N).
+
+    Returns:
+        (..., C) gathered rows.
+    """
+    return feats.index_select(0, indices.reshape(-1)).reshape(*indices.shape, feats.shape[1])
 
 
 def local_maxpool(feats: Tensor, indices: Tensor) -> Tensor:
