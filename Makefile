@@ -16,7 +16,7 @@ install:
 	@VENV=$(VENV) bash scripts/install.sh $(CONSTRAINTS)
 
 demo: install
-	$(BIN)/dmm-align train experiment=demo
+	$(BIN)/dmm-align demo
 
 test: install
 	$(BIN)/python -m pytest

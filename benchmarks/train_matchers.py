@@ -456,6 +456,8 @@ def write_readme(records: list[dict[str, Any]]) -> None:
         ("Refinement cost", "refinement_cost.md"),
         ("Table 4: the matrix diffusion (interim)", "table4.md"),
         ("Refinement effect", "refinement_effect.md"),
+        ("Extraction rule", "extraction_rule.md"),
+        ("make demo", "demo.md"),
     )
     for title, name in sections:
         path = RECORDS.parent / name  # the other scripts' tables, beside the records (their --out)

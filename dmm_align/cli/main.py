@@ -16,6 +16,7 @@ _DESCRIPTION = """\
 DMM-Align: closed-loop 2D-3D registration (image + point cloud + intrinsics -> camera pose).
 
 Commands:
+  demo        the main job: train the demo budget from scratch, test it beside chance (`dmm-align demo`)
   train       train a model (Hydra overrides, e.g. `dmm-align train data=redkitchen model=matr_baseline`)
   eval        evaluate a model or checkpoint (e.g. `dmm-align eval model=oracle data=synthetic`)
   components  list the registered components per axis and their config options
@@ -57,6 +58,9 @@ def build_parser() -> argparse.ArgumentParser:
     components = sub.add_parser("components", help="list registered components per axis")
     components.add_argument("axis", nargs="?", help="show only this axis")
     components.set_defaults(func=_components)
+    from dmm_align.cli import demo
+
+    demo.add_parser(sub)
     from dmm_align.cli import prepare
 
     prepare.add_parser(sub)
