@@ -109,8 +109,9 @@ def summarize(records: list[dict[str, Any]]) -> list[dict[str, Any]]:
         for name in names:
             values = {metric: np.concatenate([[p[metric] for p in m["rules"][name]["pairs"]] for m in members])
                       for metric in ("IR", "count", "RR")}
-            sides = [(np.array([p["RR"] for p in m["rules"][name]["pairs"]], dtype=float),
-                      np.array([p["RR"] for p in m["rules"][reference]["pairs"]], dtype=float)) for m in members]
+            # (a, b) = (the reference rule, this rule): the difference is this rule's RR minus the reference's
+            sides = [(np.array([p["RR"] for p in m["rules"][reference]["pairs"]], dtype=float),
+                      np.array([p["RR"] for p in m["rules"][name]["pairs"]], dtype=float)) for m in members]
             diff = paired_difference(sides) if name != reference else None
             rows.append({
                 "dataset": dataset, "preset": preset, "split": split, "rule": name, "reference": reference,
