@@ -157,7 +157,10 @@ def profile_preset(preset: str, args: argparse.Namespace, rate: float) -> dict[s
 
 def write_markdown(records: list[dict[str, Any]], path: Path) -> None:
     lines = ["# Where a training step goes", "",
-             "Written by `benchmarks/step_profile.py` (its docstring says how the ranges and the floor are read).", ""]
+             "Written by `benchmarks/step_profile.py` (its docstring says how the ranges and the floor are read). "
+             "One record per preset and commit, oldest first: compare a stage between commits measured on the same "
+             "CPU model, reading the float32 matrix-product rate measured beside it as how fast the machine ran "
+             "then (a shared virtual machine's speed varies from run to run).", ""]
     for record in records:
         lines += [f"## {record['preset']} (commit {record['commit']}, {record['machine']})", "",
                   f"Median step {record['step_ms']:.0f} ms (profiled); float32 matrix products at "
