@@ -58,6 +58,7 @@ from _common import (  # noqa: E402
 
 from dmm_align import sweep
 from dmm_align.sweep import JobResult, SweepJob
+from dmm_align.tasks import fit_seconds
 
 ROOT = Path(__file__).resolve().parents[1]
 # where the records, the tables and the run folders go; main() moves all three under --out
@@ -127,6 +128,9 @@ def _record(dataset: str, split: str, preset: str, seed: int, budget: str, steps
         **{m: metrics["overall"][m] for m in METRICS},
         "num_pairs": metrics["num_pairs"], "per_scene": metrics["per_scene"],
     }
+    train_seconds = fit_seconds(run_dir)
+    if train_seconds is not None:  # the training part alone (the run's timing.json), without the final test
+        record["train_s"] = train_seconds
     if metrics.get("extra_poses"):  # only then: the records of runs without further poses stay as they were
         record["extra_poses"] = extra_pose_numbers(metrics)
     pairs = metrics.get("pairs")

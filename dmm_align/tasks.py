@@ -8,7 +8,9 @@ files.
 
 from __future__ import annotations
 
+import json
 import logging
+import time
 import warnings
 from collections.abc import Iterator, Mapping
 from contextlib import contextmanager
@@ -23,13 +25,14 @@ from lightning.pytorch.utilities.rank_zero import rank_zero_only
 from omegaconf import DictConfig, OmegaConf
 
 from dmm_align.checkpoints import CONFIG_KEY, CheckpointError, checkpoint_version, migrate_config, migrate_state_dict, read_checkpoint
+from dmm_align.data.index import write_json_atomic
 from dmm_align.distributed import child_command, in_multirun, needs_own_process, run_job_in_subprocess
 from dmm_align.metrics.callback import RegistrationMetricsCallback
 from dmm_align.metrics.report import read_metrics_json, write_metrics_json
 from dmm_align.models.module import RegistrationModule
 from dmm_align.resume import AtomicCheckpointIO, RandomStateCallback, continued_loggers, finished_run
 
-__all__ = ["train", "evaluate", "build_model", "load_model_from_checkpoint"]
+__all__ = ["train", "evaluate", "build_model", "load_model_from_checkpoint", "fit_seconds", "TIMING_FILE"]
 
 log = logging.getLogger(__name__)
 
@@ -360,21 +363,62 @@ def train(cfg: DictConfig) -> dict[str, Any]:
         with _quiet_lightning():
             trainer = _trainer(cfg, callbacks, loggers, run_dir, plugins=[AtomicCheckpointIO()])
             with child_command("train", trainer):
+                fit_started = time.perf_counter()
                 trainer.fit(model, datamodule=datamodule, ckpt_path=resume, weights_only=True)
+                fit_seconds = time.perf_counter() - fit_started
                 _save_final_checkpoint(trainer)
                 if model.last_validated_step != trainer.global_step:
                     # a run that stops on max_steps mid-epoch has not validated its final weights yet
                     trainer.validate(model, datamodule=datamodule, verbose=False)
+                if trainer.is_global_zero:
+                    _record_fit_time(run_dir, fit_seconds, trainer.global_step)
                 if "val" in metrics.summaries and trainer.is_global_zero:
                     write_metrics_json(run_dir / "metrics_val.json", metrics.summaries["val"], split="val",
                                        extra_poses=metrics.extra_summaries.get("val"))
                 if not cfg.get("test_after_fit", True):
                     return metrics.summaries.get("val", {})
                 _set_test_iterations(model, cfg.get("test_ransac_iterations"))
+                test_started = time.perf_counter()
                 trainer.test(model, datamodule=datamodule, verbose=False)
+                if trainer.is_global_zero:
+                    _record_test_time(run_dir, time.perf_counter() - test_started)
                 return metrics.summaries["test"]
     finally:
         _finish_loggers(loggers)
+
+
+TIMING_FILE = "timing.json"
+"""Where a training run keeps how long its parts took: ``{"fit": [{"seconds", "end_step"}, ...], "test_seconds"}``,
+one ``fit`` entry per attempt (a resumed run appends one), so budgets are timed without their test."""
+
+
+def _read_timing(run_dir: Path) -> dict[str, Any]:
+    path = run_dir / TIMING_FILE
+    try:
+        timing = json.loads(path.read_text()) if path.is_file() else {}
+    except (OSError, json.JSONDecodeError):
+        log.warning("%s: unreadable, starting it again", path)
+        timing = {}
+    return timing if isinstance(timing, dict) else {}
+
+
+def _record_fit_time(run_dir: Path, seconds: float, end_step: int) -> None:
+    timing = _read_timing(run_dir)
+    timing["fit"] = [*timing.get("fit", []), {"seconds": round(seconds, 1), "end_step": int(end_step)}]
+    write_json_atomic(run_dir / TIMING_FILE, timing)
+
+
+def _record_test_time(run_dir: Path, seconds: float) -> None:
+    timing = _read_timing(run_dir)
+    timing["test_seconds"] = round(seconds, 1)
+    write_json_atomic(run_dir / TIMING_FILE, timing)
+
+
+def fit_seconds(run_dir: str | Path) -> float | None:
+    """The training time of a run folder (its attempts' fit times summed, the final test excluded), None when it
+    has no ``timing.json``."""
+    fits = _read_timing(Path(run_dir)).get("fit")
+    return round(sum(float(f["seconds"]) for f in fits), 1) if fits else None
 
 
 def evaluate(cfg: DictConfig) -> dict[str, Any]:

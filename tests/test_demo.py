@@ -72,4 +72,18 @@ def test_demo_trains_tests_and_tests_chance_on_the_same_pairs(tmp_path: Path) ->
     written = {name: (run_dir / name).stat().st_mtime_ns for name in ("metrics.json", "chance/metrics.json")}
     again = subprocess.run(command, cwd=REPO_ROOT, capture_output=True, text=True, check=False)
     assert again.returncode == 0 and json.loads((run_dir / "demo.json").read_text())["model"] == record["model"]
+    assert record["fit_s"] > 0 and record["test_s"] > 0
     assert {name: (run_dir / name).stat().st_mtime_ns for name in written} == written
+
+
+def test_fit_seconds_sums_the_attempts_and_leaves_the_test_out(tmp_path: Path) -> None:
+    from dmm_align.tasks import TIMING_FILE, _record_fit_time, _record_test_time, fit_seconds
+
+    assert fit_seconds(tmp_path) is None
+    _record_fit_time(tmp_path, 100.04, 400)  # killed at step 400, then resumed to the budget
+    _record_fit_time(tmp_path, 50.0, 1000)
+    _record_test_time(tmp_path, 30.0)
+    timing = json.loads((tmp_path / TIMING_FILE).read_text())
+    assert timing == {"fit": [{"seconds": 100.0, "end_step": 400}, {"seconds": 50.0, "end_step": 1000}],
+                      "test_seconds": 30.0}
+    assert fit_seconds(tmp_path) == 150.0

@@ -34,16 +34,19 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
         "demo", help="train the demo budget, test it beside chance", description=_DESCRIPTION,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    parser.add_argument("--run-dir", type=Path, default=Path("outputs/demo"), help="the run folder (default: %(default)s)")
-    parser.add_argument("--experiment", default="demo", help="the budget, conf/experiment/<name>.yaml (default: %(default)s)")
+    parser.add_argument("--run-dir", type=Path, default=Path("outputs/demo"),
+                        help="the run folder (default: %(default)s)")
+    parser.add_argument("--experiment", default="demo",
+                        help="the budget, conf/experiment/<name>.yaml (default: %(default)s)")
     parser.add_argument("overrides", nargs="*", metavar="KEY=VALUE", help="Hydra overrides for both runs")
     parser.set_defaults(func=run_demo)
     return parser
 
 
 def _dmm_align(task: str, overrides: list[str]) -> int:
-    """Runs ``dmm-align <task> OVERRIDES`` as its own process (Hydra owns its process's config state)."""
-    return subprocess.run([sys.executable, "-m", "dmm_align.cli.main", task, *overrides], check=False).returncode
+    """Runs ``dmm-align <task> OVERRIDES`` as its own process (Hydra owns a process's config state)."""
+    command = [sys.executable, "-m", "dmm_align.cli.main", task, *overrides]
+    return subprocess.run(command, check=False).returncode
 
 
 def _overall(run_dir: Path) -> dict[str, Any]:
@@ -81,9 +84,14 @@ def run_demo(args: argparse.Namespace) -> int:
         print(f"dmm-align demo: the chance evaluation failed; its log is in {chance_dir}", file=sys.stderr)
         return 1
     finished = time.perf_counter()
+    from dmm_align.tasks import TIMING_FILE, fit_seconds
+
     model, chance = _overall(run_dir), _overall(chance_dir)
+    timing = run_dir / TIMING_FILE
+    test_s = json.loads(timing.read_text()).get("test_seconds") if timing.is_file() else None
     record = {"experiment": args.experiment, "overrides": args.overrides, "model": model, "chance": chance,
-              "train_and_test_s": trained - started, "chance_s": finished - trained, "total_s": finished - started}
+              "fit_s": fit_seconds(run_dir), "test_s": test_s, "train_and_test_s": trained - started,
+              "chance_s": finished - trained, "total_s": finished - started}
     (run_dir / "demo.json").write_text(json.dumps(record, indent=2) + "\n")
     header = ["", *(f"{k} %" for k in METRICS), "RR / chance"]
     rows = demo_rows(model, chance)
