@@ -36,7 +36,7 @@ def test_top_level_keys() -> None:
 
 def test_experiment_overrides_top_level_keys() -> None:
     cfg = compose("train", ["experiment=demo"], return_hydra_config=True)
-    assert cfg.task_name == "demo" and cfg.model.name == "strict_ds" and cfg.trainer.max_steps == 900
+    assert cfg.task_name == "demo" and cfg.model.name == "strict_ds" and cfg.trainer.max_steps == 1000
     assert compose("train", ["experiment=smoke_train"]).test_ransac_iterations == 5000
 
 

@@ -8,7 +8,8 @@
 # for both rows: uncapped, chance's thousands of random matches per pair make its 50000 RANSAC iterations take
 # tens of seconds per pair (`benchmarks/results/extraction_rule.md`: RR against the cap and the mutual check).
 # The 2D3D-MATR-style baseline (`model=matr_baseline`) learns its fine matches several times slower here.
-# Sized to train and test in under ten minutes on 2 CPU cores, with a margin for a slower machine (`benchmarks/results/demo.md`).
+# Sized to train and test in about ten minutes on 2 CPU cores (`benchmarks/results/demo.md`); at 900 steps RR
+# varied from run to run between a few and 30 % on these 32 pairs, so the budget keeps its 1000 steps.
 defaults:
   - bench_synthetic_seen_hour
   - override /model: strict_ds
@@ -17,7 +18,7 @@ defaults:
 
 task_name: demo
 trainer:
-  max_steps: 900
+  max_steps: 1000
   # no validation during training; the final weights are validated (on a few pairs) when training stops
   check_val_every_n_epoch: null
   val_check_interval: 1000000
