@@ -42,8 +42,8 @@ def _same(a: Any, b: Any) -> bool:
 def judge(before: Path, after: Path) -> dict[str, Any]:
     """Per-pair differences of two runs of one checkpoint, and the verdict of the rule above."""
     run_a, run_b = load_run(before), load_run(after)
-    rows_a = {row["pair_id"]: row for row in run_a.rows}
-    rows_b = {row["pair_id"]: row for row in run_b.rows}
+    rows_a = {row["pair_id"]: row for _, row in run_a.rows}
+    rows_b = {row["pair_id"]: row for _, row in run_b.rows}
     if set(rows_a) != set(rows_b):
         missing = sorted(set(rows_a) ^ set(rows_b))[:5]
         raise SystemExit(f"error: {before} and {after} hold different pairs (e.g. {', '.join(missing)})")
