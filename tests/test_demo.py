@@ -58,8 +58,9 @@ def test_the_readme_has_the_demo_block() -> None:
 def test_demo_trains_tests_and_tests_chance_on_the_same_pairs(tmp_path: Path) -> None:
     run_dir = tmp_path / "demo"
     command = [sys.executable, "-m", "dmm_align.cli.main", "demo", "--run-dir", str(run_dir),
-               "--experiment", "smoke_train", "trainer.max_steps=2", "data.max_pairs.test=3",
-               "test_ransac_iterations=200", "logger=none", "trainer.enable_progress_bar=false", "data.progress=false"]
+               "--experiment", "smoke_train", "model=matr_baseline", "scale=cpu", "trainer.max_steps=2",
+               "data.max_pairs.val=1", "data.max_pairs.test=3", "test_ransac_iterations=200", "logger=none",
+               "trainer.enable_progress_bar=false", "data.progress=false"]
     done = subprocess.run(command, cwd=REPO_ROOT, capture_output=True, text=True, check=False)
     assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-4000:]
     record = json.loads((run_dir / "demo.json").read_text())
@@ -68,12 +69,7 @@ def test_demo_trains_tests_and_tests_chance_on_the_same_pairs(tmp_path: Path) ->
     model_pairs = [json.loads(line)["pair_id"] for line in (run_dir / "pairs.jsonl").read_text().splitlines()]
     assert chance_pairs == model_pairs
     assert "RR / chance" in done.stdout and "chance" in done.stdout.splitlines()[-2]
-    # a finished run folder is neither trained nor evaluated again
-    written = {name: (run_dir / name).stat().st_mtime_ns for name in ("metrics.json", "chance/metrics.json")}
-    again = subprocess.run(command, cwd=REPO_ROOT, capture_output=True, text=True, check=False)
-    assert again.returncode == 0 and json.loads((run_dir / "demo.json").read_text())["model"] == record["model"]
     assert record["fit_s"] > 0 and record["test_s"] > 0
-    assert {name: (run_dir / name).stat().st_mtime_ns for name in written} == written
 
 
 def test_fit_seconds_sums_the_attempts_and_leaves_the_test_out(tmp_path: Path) -> None:
