@@ -3,8 +3,9 @@
 ``tests/fixtures/golden/stages_b2c118d.pt`` holds, for each Table 4 preset (and the 2D3D-MATR-style baseline)
 under three extraction settings, the version-1 model config, its initial weights and its outputs on
 :func:`stage_inputs.two_plane_batch`, written by ``make_golden_pre.py`` with that commit's code. Here each is
-migrated to the current layout (:mod:`dmm_align.checkpoints`) and rebuilt, and its outputs must agree within
-1e-6. PIR's patch-pair labels changed definition on purpose (in-pair search) and are checked apart.
+migrated to the current layout (:mod:`dmm_align.checkpoints`) and rebuilt, and its outputs must agree to float
+rounding across CPUs (``RTOL``, ``ATOL``; near-tied top-k candidates may swap). PIR's patch-pair labels changed
+definition on purpose (in-pair search) and are checked apart.
 """
 
 from __future__ import annotations
@@ -21,7 +22,12 @@ from dmm_align.tasks import load_model_from_checkpoint
 from stage_inputs import two_plane_batch
 
 GOLDEN = Path(__file__).parent / "fixtures" / "golden"
-ATOL = 1e-6
+# The golden outputs were written on an Intel CPU; another CPU's kernels (AVX2 instead of AVX-512 oneDNN
+# paths) round differently: on an AMD EPYC by up to 1.3e-4 relative on the losses and 2.2e-5 absolute on the
+# cosines. A refactor that changes what is computed moves them by far more.
+RTOL, ATOL = 3e-4, 5e-5
+# fine top-k candidates whose logits (nearly) tie may swap ranks between CPUs: at most this share of entries
+TIE_SWAPS = 1e-3
 
 
 @pytest.fixture(scope="module")
@@ -53,12 +59,26 @@ def _infer(model, batch):
         return coarse, assignment, model.extraction(assignment, batch)
 
 
-def _assert_close(actual: torch.Tensor, expected: torch.Tensor, name: str) -> None:
+def _assert_close(actual: torch.Tensor, expected: torch.Tensor, name: str, keep: torch.Tensor | None = None) -> None:
+    """``actual`` equals ``expected`` (within RTOL / ATOL for floats), on the entries ``keep`` when given."""
     assert actual.shape == expected.shape, f"{name}: shape {tuple(actual.shape)} != {tuple(expected.shape)}"
+    actual = actual.to(expected.dtype)
+    if keep is not None:
+        actual, expected = actual[keep], expected[keep]
     if expected.dtype.is_floating_point:
-        torch.testing.assert_close(actual.to(expected.dtype), expected, atol=ATOL, rtol=0, msg=name)
+        torch.testing.assert_close(actual, expected, atol=ATOL, rtol=RTOL, msg=name)
     else:
-        assert torch.equal(actual.to(expected.dtype), expected), name
+        assert torch.equal(actual, expected), name
+
+
+def _assert_topk(assignment, fine: dict) -> None:
+    """The fine top-k candidates: the same indices but for a few near-tie swaps, the same logits and weights
+    where the indices agree."""
+    same = assignment.topk_index == fine["topk_index"]
+    assert same.shape == fine["topk_index"].shape
+    assert (~same).float().mean() <= TIE_SWAPS, f"topk_index: {int((~same).sum())} of {same.numel()} entries differ"
+    for name in ("topk_logits", "topk_weights"):
+        _assert_close(getattr(assignment, name), fine[name], name, keep=same)
 
 
 def _assert_correspondences(actual, expected: dict) -> None:
@@ -85,7 +105,8 @@ def test_inference_outputs_match_the_previous_commit(golden: dict, key: str) -> 
         _assert_close(assignment.diagnostics[name], value, name)
     if "fine" in expected:
         fine = expected["fine"]
-        for name in ("topk_index", "topk_logits", "topk_weights", "gt_col", "gt_row"):
+        _assert_topk(assignment, fine)
+        for name in ("gt_col", "gt_row"):
             _assert_close(getattr(assignment, name), fine[name], name)
         _assert_close(assignment.dustbin, fine["dustbin"], "dustbin")
 
