@@ -14,3 +14,8 @@ trainer:
 model:
   extraction:
     rank_by_score: true
+    # the extraction rule chosen on the synthetic validation paths (benchmarks/results/extraction_rule.md):
+    # mutual matches only and up to 1000 per pair; RANSAC needs inliers spread over the image more than a
+    # high inlier ratio, and 100 per pair halved RR
+    mutual: true
+    max_correspondences: 1000
