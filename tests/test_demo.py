@@ -66,10 +66,14 @@ def test_demo_trains_tests_and_tests_chance_on_the_same_pairs(tmp_path: Path) ->
     record = json.loads((run_dir / "demo.json").read_text())
     assert record["model"]["num_pairs"] == record["chance"]["num_pairs"] == 3
     chance_pairs = [json.loads(line)["pair_id"] for line in (run_dir / "chance" / "pairs.jsonl").read_text().splitlines()]
-    model_pairs = [json.loads(line)["pair_id"] for line in (run_dir / "pairs.jsonl").read_text().splitlines()]
+    model_pairs = [json.loads(line)["pair_id"] for line in (run_dir / "test" / "pairs.jsonl").read_text().splitlines()]
     assert chance_pairs == model_pairs
     assert "RR / chance" in done.stdout and "chance" in done.stdout.splitlines()[-2]
-    assert record["fit_s"] > 0 and record["test_s"] > 0
+    assert record["fit_s"] > 0 and record["test_and_chance_s"] > 0
+    # a finished folder is neither trained nor tested again
+    again = subprocess.run(command, cwd=REPO_ROOT, capture_output=True, text=True, check=False)
+    assert again.returncode == 0, again.stderr[-4000:]
+    assert "side by side" not in again.stdout and json.loads((run_dir / "demo.json").read_text())["train_s"] < 30
 
 
 def test_fit_seconds_sums_the_attempts_and_leaves_the_test_out(tmp_path: Path) -> None:

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import sys
 import time
@@ -14,13 +15,14 @@ from typing import Any
 __all__ = ["add_parser", "run_demo", "demo_rows"]
 
 _DESCRIPTION = """\
-Trains the cpu-scale 2D3D-MATR-style matcher from scratch on the embedded synthetic benchmark
-(conf/experiment/demo.yaml), tests it on test camera paths it never trained on with the protocol's
-PnP-RANSAC, then tests the same checkpoint with a random point of each candidate patch per pixel
-(`fine_chance`: chance on its own coarse stage) on the same pairs, and prints both rows: IR / FMR / RR / PIR
-and the model's RR over chance's. Writes RUN_DIR/demo.json; the runs are in RUN_DIR (the model) and
-RUN_DIR/chance. A finished RUN_DIR is not trained again (its stored results are printed): remove it, or
-give another --run-dir, to train again. Extra Hydra overrides go to both commands, e.g. `seed=1`.
+Trains the cpu-scale matcher with the strict doubly stochastic fine formulation from scratch on the embedded
+synthetic benchmark (conf/experiment/demo.yaml), then, side by side, tests it on camera paths it never
+trained on with the protocol's PnP-RANSAC and tests the same checkpoint with a random point of each
+candidate patch per pixel (`fine_chance`: chance on its own coarse stage) on the same pairs, and prints both
+rows: IR / FMR / RR / PIR and the model's RR over chance's. Writes RUN_DIR/demo.json; training is in
+RUN_DIR, the two tests in RUN_DIR/test and RUN_DIR/chance. A finished RUN_DIR is neither trained nor tested
+again (its stored results are printed): remove it, or give another --run-dir, to train again. Extra Hydra
+overrides go to every command, e.g. `seed=1`.
 
   dmm-align demo
   dmm-align demo --run-dir outputs/demo-s1 seed=1
@@ -43,10 +45,48 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     return parser
 
 
+def _command(task: str, overrides: list[str]) -> list[str]:
+    """``dmm-align <task> OVERRIDES`` as its own process (Hydra owns a process's config state)."""
+    return [sys.executable, "-m", "dmm_align.cli.main", task, *overrides]
+
+
 def _dmm_align(task: str, overrides: list[str]) -> int:
-    """Runs ``dmm-align <task> OVERRIDES`` as its own process (Hydra owns a process's config state)."""
-    command = [sys.executable, "-m", "dmm_align.cli.main", task, *overrides]
-    return subprocess.run(command, check=False).returncode
+    return subprocess.run(_command(task, overrides), check=False).returncode
+
+
+def _threads_each(processes: int) -> int:
+    """Torch threads for each of ``processes`` concurrent evaluations: the cores shared out, at least one."""
+    return max(1, (os.cpu_count() or 1) // processes)
+
+
+EVAL_LOG = "eval.log"
+
+
+def _evaluate_concurrently(jobs: dict[Path, list[str]]) -> list[Path]:
+    """Runs ``dmm-align eval OVERRIDES`` once per run folder at the same time, the cores shared out between
+    them, each writing its output to FOLDER/eval.log.
+
+    An evaluation at batch size 1 (one pair's forward pass, then its RANSAC) keeps few cores busy, so two of
+    them side by side take about as long as the slower one alone.
+
+    Returns:
+        The run folders whose evaluation failed.
+    """
+    if not jobs:
+        return []
+    env = {**os.environ, "OMP_NUM_THREADS": str(_threads_each(len(jobs)))}
+    running = {}
+    for folder, overrides in jobs.items():
+        folder.mkdir(parents=True, exist_ok=True)
+        with (folder / EVAL_LOG).open("w") as log:
+            running[folder] = subprocess.Popen(_command("eval", overrides), env=env, stdout=log,
+                                               stderr=subprocess.STDOUT)
+    return [folder for folder, process in running.items() if process.wait() != 0]
+
+
+def _newer_than(results: Path, checkpoint: Path) -> bool:
+    """Whether ``results`` exists and was written after ``checkpoint`` (so it tests those weights)."""
+    return results.is_file() and checkpoint.is_file() and results.stat().st_mtime > checkpoint.stat().st_mtime
 
 
 def _overall(run_dir: Path) -> dict[str, Any]:
@@ -69,29 +109,37 @@ def demo_rows(model: dict[str, Any], chance: dict[str, Any]) -> list[list[str]]:
 def run_demo(args: argparse.Namespace) -> int:
     run_dir: Path = args.run_dir
     common = [f"experiment={args.experiment}", *args.overrides]
-    started = time.perf_counter()
-    if _dmm_align("train", [*common, f"hydra.run.dir={run_dir}"]) != 0:
-        print(f"dmm-align demo: training failed; its log is in {run_dir}", file=sys.stderr)
-        return 1
-    trained = time.perf_counter()
     checkpoint = run_dir / "checkpoints" / "last.ckpt"
-    chance_dir = run_dir / "chance"
-    chance_done = (chance_dir / "metrics.json").is_file() and (
-        (chance_dir / "metrics.json").stat().st_mtime > checkpoint.stat().st_mtime)
-    if not chance_done and _dmm_align(
-        "eval", [*common, f"ckpt_path={checkpoint}", "fine_chance=true", f"hydra.run.dir={chance_dir}"]
-    ) != 0:
-        print(f"dmm-align demo: the chance evaluation failed; its log is in {chance_dir}", file=sys.stderr)
+    test_dir, chance_dir = run_dir / "test", run_dir / "chance"
+    started = time.perf_counter()
+    if not _newer_than(test_dir / "metrics.json", checkpoint):
+        # tested below, beside chance; a completed checkpoint is not trained again
+        if _dmm_align("train", [*common, f"hydra.run.dir={run_dir}", "test_after_fit=false"]) != 0:
+            print(f"dmm-align demo: training failed; its log is in {run_dir}", file=sys.stderr)
+            return 1
+    trained = time.perf_counter()
+    jobs = {
+        folder: [*common, f"ckpt_path={checkpoint}", *extra, f"hydra.run.dir={folder}"]
+        for folder, extra in ((test_dir, []), (chance_dir, ["fine_chance=true"]))
+        if not _newer_than(folder / "metrics.json", checkpoint)
+    }
+    if jobs:
+        print(f"testing the model and chance side by side: {', '.join(str(f / EVAL_LOG) for f in jobs)}",
+              flush=True)
+    failed = _evaluate_concurrently(jobs)
+    for folder in failed:
+        tail = (folder / EVAL_LOG).read_text(errors="replace").splitlines()[-15:]
+        print(f"dmm-align demo: the evaluation in {folder} failed; the end of {folder / EVAL_LOG}:",
+              *tail, sep="\n", file=sys.stderr)
+    if failed:
         return 1
     finished = time.perf_counter()
-    from dmm_align.tasks import TIMING_FILE, fit_seconds
+    from dmm_align.tasks import fit_seconds
 
-    model, chance = _overall(run_dir), _overall(chance_dir)
-    timing = run_dir / TIMING_FILE
-    test_s = json.loads(timing.read_text()).get("test_seconds") if timing.is_file() else None
+    model, chance = _overall(test_dir), _overall(chance_dir)
     record = {"experiment": args.experiment, "overrides": args.overrides, "model": model, "chance": chance,
-              "fit_s": fit_seconds(run_dir), "test_s": test_s, "train_and_test_s": trained - started,
-              "chance_s": finished - trained, "total_s": finished - started}
+              "fit_s": fit_seconds(run_dir), "train_s": trained - started, "test_and_chance_s": finished - trained,
+              "total_s": finished - started}
     (run_dir / "demo.json").write_text(json.dumps(record, indent=2) + "\n")
     header = ["", *(f"{k} %" for k in METRICS), "RR / chance"]
     rows = demo_rows(model, chance)
