@@ -229,9 +229,10 @@ def _callbacks(cfg: DictConfig, training: bool) -> list[L.Callback]:
     for name, conf in (cfg.get("callbacks") or {}).items():
         if conf is None or "_target_" not in conf:
             continue
-        if name == "checkpoint" and not training:
-            continue
-        callbacks.append(instantiate(conf))
+        callback = instantiate(conf)
+        if isinstance(callback, ModelCheckpoint) and not training:
+            continue  # checkpoint and milestones: an evaluation writes no checkpoint
+        callbacks.append(callback)
     return callbacks
 
 
