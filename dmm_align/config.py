@@ -62,6 +62,8 @@ class DataSchema:
     point_cap: int | None = "${scale.point_cap}"  # type: ignore[assignment]
     batch_size: int = 1
     num_workers: int = 0
+    # the loader (its workers) builds each batch's point graph with the model's recipe
+    pyramid_in_loader: bool = False
     augment: AugmentSchema = field(default_factory=AugmentSchema)
     occlusion_ratio: float = 0.0
     occlusion_ball_radius: float = 0.15

@@ -13,6 +13,7 @@ import torch
 from torch import Tensor
 
 if TYPE_CHECKING:
+    from dmm_align.models.features import PointPyramid
     from dmm_align.models.loop import LoopRound
     from dmm_align.models.matching.coarse import CoarseMatches
     from dmm_align.models.matching.fine import LocalAssignment
@@ -46,6 +47,8 @@ class PairBatch:
         scene: scene name per sample.
         pair_id: unique id per sample.
         overlap: (B,) overlap of the pair as the pair construction measured it (NaN where unknown).
+        pcd_pyramid: the clouds' point graph when the data loader built it (beside the training step, in a
+            worker; ``data.pyramid_in_loader``); the point encoder uses it when its recipe is the encoder's.
     """
 
     image: Tensor
@@ -58,6 +61,7 @@ class PairBatch:
     scene: list[str]
     pair_id: list[str]
     overlap: Tensor
+    pcd_pyramid: PointPyramid | None = None
 
     @property
     def batch_size(self) -> int:
@@ -99,7 +103,8 @@ class PairBatch:
             name: None if getattr(self, name) is None else getattr(self, name).to(device)
             for name in ("image", "depth", "intrinsics", "image_scale", "points", "lengths", "cloud_to_image", "overlap")
         }
-        return replace(self, **tensors)
+        pyramid = None if self.pcd_pyramid is None else self.pcd_pyramid.to(device)
+        return replace(self, **tensors, pcd_pyramid=pyramid)
 
 
 @dataclass(frozen=True)

@@ -41,3 +41,24 @@ def test_the_same_seed_trains_bitwise_the_same(tmp_path: Path) -> None:
     other, other_losses = _train(tmp_path / "c", seed=1)
     assert any(not torch.equal(first[name], other[name]) for name in first if first[name].is_floating_point())
     assert other_losses != first_losses
+
+
+def test_the_pyramid_built_in_a_loader_worker_trains_bitwise_the_same(tmp_path: Path, monkeypatch) -> None:
+    from dmm_align.models.point.kpconv_fpn import KPConvFPN
+
+    built_here = []
+    build = KPConvFPN.build_pyramid
+
+    def counting(self, points, lengths):
+        built_here.append(len(points))
+        return build(self, points, lengths)
+
+    monkeypatch.setattr(KPConvFPN, "build_pyramid", counting)
+    reference, reference_losses = _train(tmp_path / "in-step", seed=0)
+    assert len(built_here) == 5  # once per training step, in the step
+    built_here.clear()
+    run_task("train", [*SHORT, "seed=0", "data.pyramid_in_loader=true", "data.num_workers=1"], tmp_path / "loader")
+    assert built_here == []  # every step used the graph its loader worker built
+    checkpoint = read_checkpoint(tmp_path / "loader" / "checkpoints" / "last.ckpt")
+    different = [name for name in reference if not torch.equal(reference[name], checkpoint["state_dict"][name])]
+    assert not different, f"parameters differ with the graph built in the loader: {different[:5]}"

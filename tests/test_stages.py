@@ -3,6 +3,8 @@ stand-in option per axis (tests/stand_ins.py) that changes the output through th
 
 from __future__ import annotations
 
+import dataclasses
+
 import pytest
 import torch
 
@@ -152,3 +154,26 @@ def test_a_failed_pose_is_flagged_in_the_state() -> None:
     assert state.success is not None and state.success.tolist() == out.rounds[0].hinge.pose.success.tolist()
     assert not bool(state.success[1])  # sample 1 has no correspondence: no pose
     assert (state.confidence >= 0).all() and (state.confidence <= 1).all()
+
+
+def test_the_encoder_takes_the_loaders_point_graph_only_when_it_is_its_own() -> None:
+    from dmm_align.data.dataset import PairCollate
+    from dmm_align.models.features import PyramidRecipe
+    from dmm_align.models.point.ops import build_pyramid_from
+
+    model = _model().eval()
+    batch = two_plane_batch()
+    own = model.pyramid_recipe()
+    assert isinstance(own, PyramidRecipe) and PairCollate().pyramid is None
+    with torch.no_grad():
+        built_here = model.encode(batch).pcd
+        loaders = dataclasses.replace(batch, pcd_pyramid=build_pyramid_from(own, batch.points, batch.lengths))
+        assert loaders.to("cpu").pcd_pyramid.recipe == own
+        taken = model.encode(loaders).pcd
+        assert taken.pyramid is loaders.pcd_pyramid
+        stale = dataclasses.replace(own, neighbor_limits=tuple(n + 1 for n in own.neighbor_limits))
+        other = dataclasses.replace(batch, pcd_pyramid=build_pyramid_from(stale, batch.points, batch.lengths))
+        rebuilt = model.encode(other).pcd
+    assert torch.equal(taken.feats_f, built_here.feats_f) and torch.equal(taken.feats_c, built_here.feats_c)
+    assert rebuilt.pyramid is not other.pcd_pyramid and rebuilt.pyramid.recipe == own
+    assert torch.equal(rebuilt.feats_f, built_here.feats_f)

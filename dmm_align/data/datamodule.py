@@ -16,7 +16,8 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader
 
-from dmm_align.data.dataset import AugmentConfig, PairDataset, collate_pairs
+from dmm_align.data.dataset import AugmentConfig, PairCollate, PairDataset
+from dmm_align.models.features import PyramidRecipe
 from dmm_align.data.errors import DataError
 from dmm_align.data.index import PairIndex, PairRecord
 from dmm_align.data.pairs import PairParams
@@ -50,6 +51,9 @@ class PairDataModule(L.LightningDataModule):
         grayscale: 1-channel input.
         point_cap: points per cloud at most.
         batch_size, num_workers: loader settings (batch size per process).
+        pyramid_in_loader: the loader builds each batch's point graph with the model's recipe (in its
+            workers with ``num_workers`` > 0, beside the step; :class:`~dmm_align.data.dataset.PairCollate`)
+            when the attached model has one (``pyramid_recipe()``); the model builds it otherwise.
         augment: :class:`AugmentConfig` fields (training only).
         occlusion_ratio, occlusion_ball_radius: occlusion degradation of every split (0 = off).
         max_pairs: split -> cap on the number of pairs (evenly spaced subset), None for all.
@@ -76,6 +80,7 @@ class PairDataModule(L.LightningDataModule):
         point_cap: int | None = None,
         batch_size: int = 1,
         num_workers: int = 0,
+        pyramid_in_loader: bool = False,
         augment: dict[str, Any] | None = None,
         occlusion_ratio: float = 0.0,
         occlusion_ball_radius: float = 0.15,
@@ -99,6 +104,7 @@ class PairDataModule(L.LightningDataModule):
         self.point_cap = point_cap
         self.batch_size = batch_size
         self.num_workers = num_workers
+        self.pyramid_in_loader = pyramid_in_loader
         self.augment = AugmentConfig(**dict(augment or {}))
         self.occlusion_ratio = occlusion_ratio
         self.occlusion_ball_radius = occlusion_ball_radius
@@ -195,10 +201,18 @@ class PairDataModule(L.LightningDataModule):
         return {
             "batch_size": self.batch_size,
             "num_workers": self.num_workers,
-            "collate_fn": collate_pairs,
+            "collate_fn": PairCollate(self._pyramid_recipe()),
             "persistent_workers": self.num_workers > 0,
             "generator": torch.Generator().manual_seed(self.seed % 2**63),
         }
+
+    def _pyramid_recipe(self) -> PyramidRecipe | None:
+        """The attached model's point-graph recipe when the loader builds the graph, else None (read when a
+        loader is made: after the model calibrated its neighbour caps at the start of fitting)."""
+        if not self.pyramid_in_loader or self.trainer is None:
+            return None
+        recipe = getattr(self.trainer.lightning_module, "pyramid_recipe", None)
+        return recipe() if callable(recipe) else None
 
     def _training_progress(self) -> tuple[int, float]:
         """(batches of the current training epoch consumed, batches per epoch), from the attached trainer."""

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import cv2
@@ -15,6 +15,7 @@ from dmm_align.data.errors import DataError
 from dmm_align.data.frames import check_depth_matches, check_rigid, read_color, read_depth, read_gray
 from dmm_align.data.index import PairRecord
 from dmm_align.data.transforms import augment_cloud, cap_points, occlude_cloud
+from dmm_align.models.features import PyramidRecipe
 from dmm_align.types import PairBatch
 
 __all__ = ["AugmentConfig", "PairSample", "PairDataset", "collate_pairs", "load_cloud", "network_image"]
@@ -189,3 +190,23 @@ def collate_pairs(samples: list[PairSample]) -> PairBatch:
         pair_id=[s.pair_id for s in samples],
         overlap=torch.tensor([s.overlap for s in samples], dtype=torch.float32),
     )
+
+
+@dataclass(frozen=True)
+class PairCollate:
+    """:func:`collate_pairs`, then, with a ``pyramid`` recipe, the batch's point graph built here.
+
+    In a data loader worker this takes the pyramid's radius searches out of the training step (they run
+    while the step computes). The graph is a deterministic function of the batch's points, so a model fed it
+    computes what it computes when it builds the graph itself.
+    """
+
+    pyramid: PyramidRecipe | None = None
+
+    def __call__(self, samples: list[PairSample]) -> PairBatch:
+        batch = collate_pairs(samples)
+        if self.pyramid is None:
+            return batch
+        from dmm_align.models.point.ops import build_pyramid_from
+
+        return replace(batch, pcd_pyramid=build_pyramid_from(self.pyramid, batch.points, batch.lengths))

@@ -21,7 +21,7 @@ from typing import TYPE_CHECKING, ClassVar
 import torch
 from torch import Tensor, nn
 
-from dmm_align.models.features import ImageFeatures, PairFeatures, PointFeatures
+from dmm_align.models.features import ImageFeatures, PairFeatures, PointFeatures, PointPyramid, PyramidRecipe
 from dmm_align.types import Correspondences, GeometricState, PairBatch, PoseEstimate
 
 if TYPE_CHECKING:
@@ -55,10 +55,18 @@ class ImageBackbone(nn.Module):
 
 
 class PointBackbone(nn.Module):
-    """Point encoder: packed clouds ``(sum N_b, 3)`` with ``lengths (B,)`` -> point features (or None)."""
+    """Point encoder: packed clouds ``(sum N_b, 3)`` with ``lengths (B,)`` -> point features (or None).
 
-    def forward(self, points: Tensor, lengths: Tensor) -> PointFeatures | None:
+    ``pyramid`` is the clouds' point graph when the data loader built it with this encoder's
+    :meth:`pyramid_recipe` (an encoder without a graph has no recipe and ignores it).
+    """
+
+    def forward(self, points: Tensor, lengths: Tensor, pyramid: PointPyramid | None = None) -> PointFeatures | None:
         raise NotImplementedError
+
+    def pyramid_recipe(self) -> PyramidRecipe | None:
+        """What the encoder builds its point graph with; None: it builds none."""
+        return None
 
 
 class CoarseStage(nn.Module):

@@ -5,11 +5,12 @@ Naming: ``_c`` / ``_f`` for the coarse / fine level. Every object is frozen and 
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
+import torch
 from torch import Tensor
 
-__all__ = ["ImageFeatures", "PointPyramid", "PointFeatures", "PairFeatures"]
+__all__ = ["ImageFeatures", "PyramidRecipe", "PointPyramid", "PointFeatures", "PairFeatures"]
 
 
 @dataclass(frozen=True)
@@ -41,6 +42,30 @@ class ImageFeatures:
 
 
 @dataclass(frozen=True)
+class PyramidRecipe:
+    """Everything a point pyramid is built from besides the points (``build_point_pyramid``'s arguments), so a
+    pyramid built elsewhere (in a data loader worker) is known to be the one an encoder would build.
+
+    Attributes:
+        num_stages: levels L.
+        voxel_size: level-0 voxel size.
+        radius_factor: neighbourhood radius in voxels.
+        neighbor_limits: L neighbour caps.
+        upsample_neighbors: neighbours of the upsampling graph.
+        voxelize_input: whether level 0 is grid-subsampled too.
+        backend: radius search backend.
+    """
+
+    num_stages: int
+    voxel_size: float
+    radius_factor: float
+    neighbor_limits: tuple[int, ...]
+    upsample_neighbors: int = 1
+    voxelize_input: bool = False
+    backend: str = "auto"
+
+
+@dataclass(frozen=True)
 class PointPyramid:
     """Packed multi-level point graph of a batch (built once per batch, without gradients).
 
@@ -58,6 +83,7 @@ class PointPyramid:
             (radius ``2 * radii[i]``), the decoder's upsampling graph.
         voxel_sizes: per level, the voxel size of its grid (level 0: the nominal input resolution).
         radii: per level, the neighbourhood (and KPConv) radius.
+        recipe: what it was built with; None when unknown.
     """
 
     points: tuple[Tensor, ...]
@@ -67,10 +93,18 @@ class PointPyramid:
     upsampling: tuple[Tensor, ...]
     voxel_sizes: tuple[float, ...]
     radii: tuple[float, ...]
+    recipe: PyramidRecipe | None = None
 
     @property
     def num_levels(self) -> int:
         return len(self.points)
+
+    def to(self, device: torch.device | str) -> PointPyramid:
+        def move(tensors: tuple[Tensor, ...]) -> tuple[Tensor, ...]:
+            return tuple(t.to(device) for t in tensors)
+
+        return replace(self, points=move(self.points), lengths=move(self.lengths), neighbors=move(self.neighbors),
+                       subsampling=move(self.subsampling), upsampling=move(self.upsampling))
 
     @property
     def batch_size(self) -> int:

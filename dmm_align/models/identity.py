@@ -16,7 +16,7 @@ from dmm_align.models.base import (
     TeacherInput,
     TeacherOutput,
 )
-from dmm_align.models.features import PairFeatures
+from dmm_align.models.features import PairFeatures, PointPyramid
 from dmm_align.models.matching.fine import LocalAssignment
 from dmm_align.models.pose_solvers import RansacP3P
 from dmm_align.registry import AXES
@@ -37,7 +37,7 @@ class NoImageBackbone(ImageBackbone):
 class NoPointBackbone(PointBackbone):
     """No point features, for models that use none (the oracle)."""
 
-    def forward(self, points: Tensor, lengths: Tensor) -> None:
+    def forward(self, points: Tensor, lengths: Tensor, pyramid: PointPyramid | None = None) -> None:
         return None
 
 

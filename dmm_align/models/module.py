@@ -24,7 +24,7 @@ from dmm_align.models.base import (
     Teacher,
     TeacherInput,
 )
-from dmm_align.models.features import PairFeatures
+from dmm_align.models.features import PairFeatures, PyramidRecipe
 from dmm_align.models.loop import Coupling, FullCoupling, LoopRound, LoopSettings
 from dmm_align.models.matching.coarse import CoarseMatches
 from dmm_align.models.matching.fine import LocalAssignment
@@ -149,8 +149,15 @@ class RegistrationModule(L.LightningModule):
         with stage_range("encode.image"):
             img = self.image_backbone(batch.image)
         with stage_range("encode.points"):
-            pcd = self.point_backbone(batch.points, batch.lengths)
+            pyramid = batch.pcd_pyramid
+            if pyramid is not None and pyramid.recipe != self.point_backbone.pyramid_recipe():
+                pyramid = None  # built with other neighbour caps (or another encoder's recipe): built again here
+            pcd = self.point_backbone(batch.points, batch.lengths, pyramid)
         return PairFeatures(img, pcd)
+
+    def pyramid_recipe(self) -> PyramidRecipe | None:
+        """The point encoder's graph recipe, for a data loader that builds the graph (``data.pyramid_in_loader``)."""
+        return self.point_backbone.pyramid_recipe()
 
     def close_loop(
         self, batch: PairBatch, feats: PairFeatures, assignment: LocalAssignment | None, training: bool

@@ -21,11 +21,12 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from dmm_align.models.features import PointFeatures, PointPyramid
+from dmm_align.models.base import PointBackbone
+from dmm_align.models.features import PointFeatures, PointPyramid, PyramidRecipe
 from dmm_align.models.point.kpconv import InfluenceCache, KPConvBlock, KPResidualBlock, UnaryBlock
 from dmm_align.models.point.ops import (
     SearchBackend,
-    build_point_pyramid,
+    build_pyramid_from,
     calibrate_neighbors,
     knn_interpolate,
     nearest_upsample,
@@ -36,7 +37,7 @@ __all__ = ["KPConvFPN"]
 
 
 @AXES["point_backbone"].register("kpconv_fpn")
-class KPConvFPN(nn.Module):
+class KPConvFPN(PointBackbone):
     """KPConv-FPN encoder over packed clouds.
 
     Args:
@@ -143,19 +144,15 @@ class KPConvFPN(nn.Module):
         self.neighbor_limits.copy_(torch.tensor(limits, dtype=torch.long))
         return limits
 
+    def pyramid_recipe(self) -> PyramidRecipe:
+        """What this encoder builds its point graph with (its calibrated neighbour caps included)."""
+        return PyramidRecipe(self.num_stages, self.voxel_size, self.radius_factor,
+                             tuple(int(n) for n in self.neighbor_limits.tolist()), self.upsample_neighbors,
+                             self.voxelize_input, self.search_backend)
+
     def build_pyramid(self, points: Tensor, lengths: Tensor) -> PointPyramid:
         """The point graph this encoder expects (also usable in a data loader's collate)."""
-        return build_point_pyramid(
-            points,
-            lengths,
-            self.num_stages,
-            self.voxel_size,
-            self.radius_factor,
-            self.neighbor_limits.tolist(),
-            upsample_neighbors=self.upsample_neighbors,
-            voxelize_input=self.voxelize_input,
-            backend=self.search_backend,
-        )
+        return build_pyramid_from(self.pyramid_recipe(), points, lengths)
 
     def _upsample(self, feats: Tensor, pyramid: PointPyramid, level: int) -> Tensor:
         """Level ``level + 1`` features -> level ``level`` points."""

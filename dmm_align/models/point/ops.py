@@ -21,7 +21,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from dmm_align.models.features import PointPyramid
+from dmm_align.models.features import PointPyramid, PyramidRecipe
 
 __all__ = [
     "SearchBackend",
@@ -31,6 +31,7 @@ __all__ = [
     "neighbor_upper_bound",
     "calibrate_neighbors",
     "build_point_pyramid",
+    "build_pyramid_from",
     "gather_padded",
     "gather_rows",
     "local_maxpool",
@@ -418,6 +419,17 @@ def build_point_pyramid(
         upsampling=tuple(upsampling),
         voxel_sizes=tuple(_level_voxel_sizes(num_stages, voxel_size)),
         radii=tuple(radii),
+        recipe=PyramidRecipe(num_stages, float(voxel_size), float(radius_factor), tuple(limits),
+                             int(upsample_neighbors), bool(voxelize_input), backend),
+    )
+
+
+def build_pyramid_from(recipe: PyramidRecipe, points: Tensor, lengths: Tensor) -> PointPyramid:
+    """:func:`build_point_pyramid` of a packed batch with the arguments of ``recipe``."""
+    return build_point_pyramid(
+        points, lengths, recipe.num_stages, recipe.voxel_size, recipe.radius_factor, recipe.neighbor_limits,
+        upsample_neighbors=recipe.upsample_neighbors, voxelize_input=recipe.voxelize_input,
+        backend=recipe.backend,  # type: ignore[arg-type]
     )
 
 
