@@ -1,0 +1,125 @@
+"""Training time of a budget, the final test excluded: presets x loader variants, each trained from scratch.
+
+    python benchmarks/fit_time.py [--presets matr_baseline strict_ds] [--steps 300] [--threads 2]
+        [--variants in_step loader] [--experiment bench_synthetic_seen_hour] [KEY=VALUE ...]
+
+Per preset and variant, runs ``dmm-align train experiment=EXPERIMENT model=PRESET trainer.max_steps=STEPS``
+without validation and without the final test, in a fresh folder under ``benchmarks/runs/fit_time``, one run
+at a time (``OMP_NUM_THREADS=--threads``), and reads the fit time the run wrote (``timing.json``). The
+variants are how the data loader runs beside the step:
+
+- ``in_step``: no loader worker; the step loads its pair and builds the point graph itself (the default);
+- ``loader``: one loader worker that loads the pair and builds the point graph (``data.num_workers=1
+  data.pyramid_in_loader=true``) while the step computes.
+
+Records seconds per step (the fit time over the steps, the calibration of the neighbour caps and the first
+steps included) and the projected time of 3000 steps into ``benchmarks/results/fit_time.{json,md}`` (a
+record per preset, variant, steps and commit). Time it on a machine doing nothing else.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import (  # noqa: E402
+    ROOT, add_allow_dirty, append_record, machine_info, markdown_table, require_committed_code,
+)
+
+OUT = ROOT / "benchmarks" / "results" / "fit_time"
+RUNS = ROOT / "benchmarks" / "runs" / "fit_time"
+VARIANTS: dict[str, list[str]] = {
+    "in_step": [],
+    "loader": ["data.num_workers=1", "data.pyramid_in_loader=true"],
+}
+"""Variant -> the overrides that make it."""
+NO_VALIDATION = ["trainer.val_check_interval=1000000", "trainer.check_val_every_n_epoch=null",
+                 "trainer.limit_val_batches=0", "test_after_fit=false", "logger=none"]
+
+
+def train_command(preset: str, variant: str, steps: int, experiment: str, run_dir: Path,
+                  extra: list[str]) -> list[str]:
+    return [sys.executable, "-m", "dmm_align.cli.main", "train", f"experiment={experiment}", f"model={preset}",
+            f"trainer.max_steps={steps}", *NO_VALIDATION, *VARIANTS[variant], *extra, f"hydra.run.dir={run_dir}"]
+
+
+def time_run(preset: str, variant: str, steps: int, experiment: str, threads: int, extra: list[str],
+             runs: Path = RUNS) -> dict[str, Any]:
+    """One training from scratch; its fit time (``timing.json``) and the wall time of the whole command."""
+    from dmm_align.tasks import fit_seconds
+
+    run_dir = runs / f"{preset}-{variant}-{steps}"
+    if run_dir.exists():
+        shutil.rmtree(run_dir)
+    env = {**os.environ, "OMP_NUM_THREADS": str(threads)}
+    command = train_command(preset, variant, steps, experiment, run_dir, extra)
+    started = time.perf_counter()
+    code = subprocess.run(command, env=env, check=False).returncode
+    wall = time.perf_counter() - started
+    if code != 0:
+        raise SystemExit(f"error: training {preset} ({variant}) exited with {code}; see {run_dir}")
+    fit = fit_seconds(run_dir)
+    if fit is None:
+        raise SystemExit(f"error: {run_dir}: the run wrote no timing.json")
+    return {"preset": preset, "variant": variant, "steps": steps, "experiment": experiment, "overrides": extra,
+            "threads": threads, "fit_s": fit, "s_per_step": fit / steps, "projected_3000_min": fit / steps * 3000 / 60,
+            "wall_s": round(wall, 1)}
+
+
+def markdown(records: list[dict[str, Any]]) -> str:
+    rows = [[r["preset"], r["variant"], str(r["steps"]), f"{r['fit_s']:.0f}", f"{1000 * r['s_per_step']:.0f}",
+             f"{r['projected_3000_min']:.1f}", r["git_commit"], r["machine"]] for r in records]
+    return "\n".join([
+        "# Training time per step", "",
+        "Written by `benchmarks/fit_time.py` from `fit_time.json`; do not edit. Each row one training from "
+        "scratch on its own on the machine, without validation and the final test; ms per step is the fit time "
+        "over the steps (the neighbour-cap calibration and the first steps included), the 3000-step time its "
+        "projection. `in_step`: the step loads its pair and builds the point graph; `loader`: one loader worker "
+        "does both beside the step.", "",
+        markdown_table(["preset", "variant", "steps", "fit s", "ms / step", "3000 steps, min", "commit", "machine"],
+                       rows),
+        "", f"`{records[-1]['command']}`" if records else "", "",
+    ]).rstrip() + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--presets", nargs="+", default=["matr_baseline", "strict_ds"])
+    parser.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
+    parser.add_argument("--steps", type=int, default=300, help="training steps per run (default: %(default)s)")
+    parser.add_argument("--threads", type=int, default=2, help="OMP_NUM_THREADS of each run (default: %(default)s)")
+    parser.add_argument("--experiment", default="bench_synthetic_seen_hour",
+                        help="the budget's experiment (default: %(default)s)")
+    parser.add_argument("--out", type=Path, default=OUT, help="record path without suffix (default: %(default)s)")
+    parser.add_argument("overrides", nargs="*", metavar="KEY=VALUE", help="extra Hydra overrides for every run")
+    add_allow_dirty(parser)
+    args = parser.parse_args(argv)
+    if args.steps < 1:
+        parser.error(f"--steps must be >= 1, got {args.steps}")
+    out: Path = args.out
+    commit = require_committed_code(args.allow_dirty, [out.with_suffix(".json"), out.with_suffix(".md")], "--out PATH")
+    command = " ".join(["python benchmarks/fit_time.py", "--presets", *args.presets, "--variants", *args.variants,
+                        "--steps", str(args.steps), "--threads", str(args.threads), "--experiment", args.experiment,
+                        *args.overrides])
+    records: list[dict[str, Any]] = []
+    for preset in args.presets:
+        for variant in args.variants:
+            record = {**time_run(preset, variant, args.steps, args.experiment, args.threads, args.overrides),
+                      "git_commit": commit, "machine": machine_info(), "command": command}
+            records = append_record(out.with_suffix(".json"), record, replaces=lambda r, rec=record: all(
+                r.get(k) == rec[k] for k in ("preset", "variant", "steps", "experiment", "overrides", "git_commit")))
+            out.with_suffix(".md").write_text(markdown(records))
+            print(f"{preset} {variant}: {1000 * record['s_per_step']:.0f} ms/step over {args.steps} steps "
+                  f"(3000 steps: {record['projected_3000_min']:.1f} min)", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

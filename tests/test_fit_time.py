@@ -1,0 +1,29 @@
+"""``benchmarks/fit_time.py``: the training command of each variant and the table it writes."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+from dmm_align.config import compose
+from dmm_align.paths import REPO_ROOT
+
+sys.path.insert(0, str(REPO_ROOT / "benchmarks"))
+import fit_time  # noqa: E402
+
+
+def test_the_loader_variant_differs_from_the_default_by_the_loader_only(tmp_path: Path) -> None:
+    base = fit_time.train_command("strict_ds", "in_step", 300, "bench_synthetic_seen_hour", tmp_path, ["seed=1"])
+    loader = fit_time.train_command("strict_ds", "loader", 300, "bench_synthetic_seen_hour", tmp_path, ["seed=1"])
+    assert set(loader) - set(base) == {"data.num_workers=1", "data.pyramid_in_loader=true"}
+    overrides = loader[loader.index("train") + 1:-1]
+    cfg = compose("train", [*overrides, "paths.run_dir=/tmp/unused"])
+    assert cfg.trainer.max_steps == 300 and cfg.data.pyramid_in_loader and cfg.data.num_workers == 1
+    assert cfg.test_after_fit is False and cfg.trainer.limit_val_batches == 0 and cfg.seed == 1
+
+
+def test_the_table_has_a_row_per_record_with_its_projection() -> None:
+    record = {"preset": "strict_ds", "variant": "loader", "steps": 300, "fit_s": 120.0, "s_per_step": 0.4,
+              "projected_3000_min": 20.0, "git_commit": "abc1234", "machine": "a CPU", "command": "python ..."}
+    text = fit_time.markdown([record])
+    assert "| strict_ds | loader | 300 | 120 | 400 | 20.0 | abc1234 | a CPU |" in text and "`python ...`" in text
