@@ -442,7 +442,9 @@ def write_readme(records: list[dict[str, Any]]) -> None:
         "kernel has a learnable offset minus log(patch points), which starts every row below mass 1, and its",
         "fine loss weight is 1 again; since commit 1f460ed it weights its fine loss 0.25; since commit 0c7af28 it",
         "is partial transport with a learned total mass (no offset) and weights its fine loss 1; since commit",
-        "b45dd3b the loss of a GT-unmatched row is log(1 + its demand), not -log(1 - its row sum).",
+        "b45dd3b the loss of a GT-unmatched row is log(1 + its demand), not -log(1 - its row sum). Since commit",
+        "e729a17 the `*_hour` budgets keep mutual matches only, up to 1000 per pair (the extraction rule chosen on",
+        "the synthetic validation paths); their records before it kept 100 per pair.",
         "",
         tables(records) if records else "(no records yet)",
         "",
@@ -462,6 +464,8 @@ def write_readme(records: list[dict[str, Any]]) -> None:
         ("Refinement effect", "refinement_effect.md"),
         ("Extraction rule", "extraction_rule.md"),
         ("make demo", "demo.md"),
+        ("Test metrics against training steps", "rr_vs_steps.md"),
+        ("Training time per step", "fit_time.md"),
     )
     for title, name in sections:
         path = RECORDS.parent / name  # the other scripts' tables, beside the records (their --out)
