@@ -110,7 +110,7 @@ def brute_radius_neighbors(
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
-@pytest.mark.parametrize("k", [6, 64])
+@pytest.mark.parametrize("k", [1, 6, 64])
 def test_radius_neighbors_matches_brute_force(backend: str, k: int) -> None:
     g = torch.Generator().manual_seed(1)
     # all samples occupy the same region, so a search crossing samples would be caught
@@ -134,6 +134,18 @@ def test_radius_neighbors_backends_agree_on_a_scan() -> None:
     o3d = radius_neighbors(points, lengths, points, lengths, 0.0625, 32, backend="open3d")
     assert torch.equal(grid, o3d)
     assert (grid[:, 0] == torch.arange(points.shape[0])).all()  # a point is its own nearest neighbour
+
+
+@pytest.mark.parametrize("radius, everyone_found", [(0.1, False), (4.0, True)])
+def test_the_nearest_point_within_a_radius_is_the_same_from_every_backend(radius: float, everyone_found: bool) -> None:
+    """A cap of one (the patches' nearest node, the decoder's upsampling) takes open3d's kd-tree search."""
+    points, lengths = packed([room_cloud(3000, 0), room_cloud(2000, 1)])
+    nodes, node_lengths = grid_subsample(points, lengths, 0.4)
+    grid = radius_neighbors(points, lengths, nodes, node_lengths, radius, 1, backend="grid")
+    o3d = radius_neighbors(points, lengths, nodes, node_lengths, radius, 1, backend="open3d")
+    assert torch.equal(grid, o3d)
+    found = grid[:, 0] < nodes.shape[0]
+    assert found.any() and bool(found.all()) == everyone_found
 
 
 def test_radius_neighbors_rejects_bad_arguments() -> None:

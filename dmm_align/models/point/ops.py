@@ -136,6 +136,15 @@ def _radius_neighbors_open3d(
         if q1 == q0 or s1 == s0:
             continue
         nns = o3c.nns.NearestNeighborSearch(o3c.Tensor(support_np[s0:s1]))
+        if max_neighbors == 1:
+            # the nearest point, then the radius: a kd-tree query, where the hybrid index scans every support
+            # point of its radius-sized cells (the patches' and the upsampling's wide radii cover most of a cloud)
+            if not nns.knn_index():
+                raise RuntimeError("open3d knn_index failed")
+            indices, sq_distances = nns.knn_search(o3c.Tensor(query_np[q0:q1]), 1)
+            inside = sq_distances.numpy() < radius * radius
+            out[q0:q1] = np.where(inside, indices.numpy() + s0, num_support)
+            continue
         if not nns.hybrid_index(radius):
             raise RuntimeError("open3d hybrid_index failed")
         indices, _, _ = nns.hybrid_search(o3c.Tensor(query_np[q0:q1]), radius, max_neighbors)
