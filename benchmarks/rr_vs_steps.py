@@ -1,6 +1,7 @@
 """Test metrics against training steps: each milestone checkpoint of training runs tested on every test pair.
 
     python benchmarks/rr_vs_steps.py RUN_DIR [RUN_DIR ...] --name NAME [--jobs 2] [--trained-at COMMIT]
+        [--set KEY=VALUE ...]
 
 Each RUN_DIR is a ``dmm-align train`` folder (one per seed of one preset and budget) trained with milestone
 checkpoints, ``callbacks=milestones`` (RUN_DIR/milestones/epoch=E-step=N.ckpt every 1000 steps), e.g.
@@ -8,11 +9,11 @@ checkpoints, ``callbacks=milestones`` (RUN_DIR/milestones/epoch=E-step=N.ckpt ev
     dmm-align train experiment=bench_redkitchen_long model=matr_baseline data=redkitchen \\
         data.raw_root=<the 7-Scenes redkitchen sample> callbacks=milestones seed=0 hydra.run.dir=RUN_DIR
 
-Every milestone short of the run's final step is tested with ``dmm-align eval`` (the protocol's RANSAC, all
-test pairs) into RUN_DIR/steps/step-N, ``--jobs`` evaluations at a time with the cores shared out; the
-final step is the run's own test (RUN_DIR/metrics.json). A finished evaluation is not run again. The eval
-takes the run's own data overrides (RUN_DIR/.hydra/overrides.yaml: ``experiment``, ``data``, ``seed``,
-``scale``, ``protocol``); the model comes from the checkpoint.
+Every milestone, the final step's included, is tested with ``dmm-align eval`` (the protocol's RANSAC) into
+RUN_DIR/steps/step-N, ``--jobs`` evaluations at a time with the cores shared out; a finished evaluation is
+not run again. The eval takes the run's own data overrides (RUN_DIR/.hydra/overrides.yaml: ``experiment``,
+``data``, ``seed``, ``scale``, ``protocol``), then ``--set``'s (e.g. ``data.max_pairs.test=null``: every
+test pair of a budget that tests on fewer); the model comes from the checkpoint.
 
 Per step it records each seed's IR / FMR / RR / PIR, their mean and spread, a 95 % bootstrap interval of
 the mean RR (test pairs resampled within scenes, the same draws for every seed), and what separates the
@@ -78,24 +79,9 @@ def eval_overrides(run_dir: Path) -> list[str]:
     return kept
 
 
-def final_step(run_dir: Path) -> int | None:
-    """The step of the run's own test (its pairs' ``step``), None when it has not tested yet."""
-    from dmm_align.metrics.report import iter_pairs_jsonl
-
-    pairs = run_dir / "pairs.jsonl"
-    if not (run_dir / "metrics.json").is_file() or not pairs.is_file():
-        return None
-    steps = {int(row["step"]) for _, row in iter_pairs_jsonl(pairs)}
-    return steps.pop() if len(steps) == 1 else None
-
-
 def step_folders(run_dir: Path) -> dict[int, Path]:
-    """``{step: folder with metrics.json}``: the milestones' evaluation folders and the run's own test."""
-    folders = {step: run_dir / "steps" / f"step-{step}" for step in milestones(run_dir)}
-    last = final_step(run_dir)
-    if last is not None:
-        folders[last] = run_dir
-    return folders
+    """``{step: evaluation folder}`` of the run's milestones."""
+    return {step: run_dir / "steps" / f"step-{step}" for step in milestones(run_dir)}
 
 
 def _is_done(folder: Path, checkpoint: Path) -> bool:
@@ -103,15 +89,15 @@ def _is_done(folder: Path, checkpoint: Path) -> bool:
     return metrics.is_file() and metrics.stat().st_mtime > checkpoint.stat().st_mtime
 
 
-def pending_evaluations(run_dirs: Sequence[Path]) -> list[tuple[Path, list[str]]]:
-    """``(folder, dmm-align eval command)`` of each milestone not yet tested (the final step excluded)."""
+def pending_evaluations(run_dirs: Sequence[Path], extra: Sequence[str] = ()) -> list[tuple[Path, list[str]]]:
+    """``(folder, dmm-align eval command)`` of each milestone not yet tested; ``extra``: overrides after the
+    run's own."""
     commands = []
     for run_dir in run_dirs:
-        last = final_step(run_dir)
-        overrides = eval_overrides(run_dir)
+        overrides = [*eval_overrides(run_dir), *extra]
         for step, checkpoint in milestones(run_dir).items():
             folder = run_dir / "steps" / f"step-{step}"
-            if step == last or _is_done(folder, checkpoint):
+            if _is_done(folder, checkpoint):
                 continue
             commands.append((folder, [sys.executable, "-m", "dmm_align.cli.main", "eval", *overrides,
                                       f"ckpt_path={checkpoint}", f"hydra.run.dir={folder}", "logger=none",
@@ -196,8 +182,9 @@ def step_summary(step: int, folders: Sequence[Path], resamples: int) -> dict[str
 
 
 def curve(run_dirs: Sequence[Path], resamples: int) -> list[dict[str, Any]]:
-    """The per-step summaries over the steps every run has."""
-    per_run = [step_folders(run_dir) for run_dir in run_dirs]
+    """The per-step summaries over the steps every run has tested."""
+    per_run = [{step: folder for step, folder in step_folders(run_dir).items() if (folder / "metrics.json").is_file()}
+               for run_dir in run_dirs]
     steps = sorted(set.intersection(*(set(folders) for folders in per_run)))
     return [step_summary(step, [folders[step] for folders in per_run], resamples) for step in steps]
 
@@ -251,6 +238,8 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--jobs", type=int, default=2, help="evaluations at a time (default: %(default)s)")
     parser.add_argument("--resamples", type=int, default=10_000, help="bootstrap replicates (0: no interval)")
     parser.add_argument("--trained-at", help="the commit the runs were trained at (recorded beside them)")
+    parser.add_argument("--set", dest="overrides", nargs="*", default=[], metavar="KEY=VALUE",
+                        help="overrides of every evaluation after the run's own, e.g. data.max_pairs.test=null")
     parser.add_argument("--out", type=Path, default=OUT, help="record path without suffix (default: %(default)s)")
     add_allow_dirty(parser)
     return parser
@@ -268,7 +257,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.jobs < 1:
         raise SystemExit(f"error: --jobs must be >= 1, got {args.jobs}")
     started = time.perf_counter()
-    commands = pending_evaluations(args.runs)
+    for override in args.overrides:
+        if "=" not in override:
+            raise SystemExit(f"error: --set {override!r}: expected KEY=VALUE")
+    commands = pending_evaluations(args.runs, args.overrides)
     print(f"{len(commands)} milestone evaluations to run, {args.jobs} at a time", flush=True)
     run_concurrently(commands, args.jobs)
     steps = curve(args.runs, args.resamples)
@@ -276,12 +268,13 @@ def main(argv: list[str] | None = None) -> int:
         raise SystemExit("error: the runs have no step in common with test metrics")
     seeds = sorted({int(run["seed"]) for run in (yaml.safe_load((r / "config.yaml").read_text()) for r in args.runs)})
     record = {
-        "name": args.name, "runs": [str(r) for r in args.runs], "seeds": seeds,
+        "name": args.name, "runs": [str(r) for r in args.runs], "seeds": seeds, "overrides": args.overrides,
         "num_pairs": steps[-1]["num_pairs"], "steps": steps, "trained_at": args.trained_at,
         "git_commit": commit, "machine": machine_info(), "seconds": round(time.perf_counter() - started, 1),
         "command": "python benchmarks/rr_vs_steps.py " + " ".join(
             [*map(str, args.runs), "--name", f"'{args.name}'", "--jobs", str(args.jobs)]
-            + (["--trained-at", args.trained_at] if args.trained_at else [])),
+            + (["--trained-at", args.trained_at] if args.trained_at else [])
+            + (["--set", *args.overrides] if args.overrides else [])),
     }
     records = append_record(out.with_suffix(".json"), record, replaces=lambda r: r["name"] == args.name)
     out.with_suffix(".md").write_text(markdown(records))

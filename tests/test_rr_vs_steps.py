@@ -40,9 +40,9 @@ def _write_results(folder: Path, step: int, seed: int, registered: list[bool], i
     (folder / "metrics.json").write_text(json.dumps(document))
 
 
-def _training_run(root: Path, seed: int, registered_at: dict[int, list[bool]], final: int | None) -> Path:
-    """A run folder with a milestone per step of ``registered_at``; the steps but ``final`` are tested in
-    steps/step-N, ``final`` is the run's own test (None: the run has not tested)."""
+def _training_run(root: Path, seed: int, registered_at: dict[int, list[bool] | None]) -> Path:
+    """A run folder with a milestone per step of ``registered_at``, each tested in steps/step-N with those
+    registrations (None: not tested yet)."""
     run = root / f"s{seed}"
     (run / ".hydra").mkdir(parents=True)
     (run / ".hydra" / "overrides.yaml").write_text(yaml.safe_dump([o.replace("seed=1", f"seed={seed}") for o in OVERRIDES]))
@@ -53,13 +53,14 @@ def _training_run(root: Path, seed: int, registered_at: dict[int, list[bool]], f
         checkpoint = run / "milestones" / f"epoch=0-step={step}.ckpt"
         checkpoint.write_bytes(b"")
         os.utime(checkpoint, (1, 1))  # older than the results written below
-        ir = [0.3 if r else 0.02 for r in registered]
-        _write_results(run if step == final else run / "steps" / f"step-{step}", step, seed, registered, ir)
+        if registered is not None:
+            ir = [0.3 if r else 0.02 for r in registered]
+            _write_results(run / "steps" / f"step-{step}", 0, seed, registered, ir)
     return run
 
 
 def test_the_evaluations_repeat_the_runs_data_and_protocol_only(tmp_path: Path) -> None:
-    run = _training_run(tmp_path, 3, {}, None)
+    run = _training_run(tmp_path, 3, {})
     assert rr_vs_steps.eval_overrides(run) == ["experiment=bench_redkitchen_long", "data=redkitchen",
                                                "data.raw_root=/data/redkitchen", "seed=3"]
     (run / ".hydra" / "overrides.yaml").write_text("a: mapping")
@@ -67,24 +68,23 @@ def test_the_evaluations_repeat_the_runs_data_and_protocol_only(tmp_path: Path) 
         rr_vs_steps.eval_overrides(run)
 
 
-def test_only_untested_milestones_short_of_the_final_step_are_evaluated(tmp_path: Path) -> None:
-    run = _training_run(tmp_path, 0, {1000: [True, False], 2000: [True, True]}, final=2000)
-    (run / "milestones" / "epoch=1-step=3000.ckpt").write_bytes(b"")  # a milestone not tested yet
-    pending = rr_vs_steps.pending_evaluations([run])
+def test_only_untested_milestones_are_evaluated(tmp_path: Path) -> None:
+    run = _training_run(tmp_path, 0, {1000: [True, False], 2000: [True, True], 3000: None})
+    pending = rr_vs_steps.pending_evaluations([run], ["data.max_pairs.test=null"])
     assert [folder for folder, _ in pending] == [run / "steps" / "step-3000"]
     command = pending[0][1]
     assert command[command.index("eval") + 1:] == [
         "experiment=bench_redkitchen_long", "data=redkitchen", "data.raw_root=/data/redkitchen", "seed=0",
-        f"ckpt_path={run / 'milestones' / 'epoch=1-step=3000.ckpt'}", f"hydra.run.dir={run / 'steps' / 'step-3000'}",
-        "logger=none", "trainer.enable_progress_bar=false"]
+        "data.max_pairs.test=null", f"ckpt_path={run / 'milestones' / 'epoch=0-step=3000.ckpt'}",
+        f"hydra.run.dir={run / 'steps' / 'step-3000'}", "logger=none", "trainer.enable_progress_bar=false"]
     # a checkpoint rewritten after its test is tested again
     os.utime(run / "milestones" / "epoch=0-step=1000.ckpt")
     assert run / "steps" / "step-1000" in [folder for folder, _ in rr_vs_steps.pending_evaluations([run])]
 
 
 def test_the_curve_has_each_common_step_with_seeds_interval_and_the_failed_pairs_profile(tmp_path: Path) -> None:
-    runs = [_training_run(tmp_path, 0, {1000: [True, False, False, False], 2000: [True, True, True, False]}, 2000),
-            _training_run(tmp_path, 1, {1000: [False, False, False, False], 2000: [True, True, False, False]}, 2000)]
+    runs = [_training_run(tmp_path, 0, {1000: [True, False, False, False], 2000: [True, True, True, False]}),
+            _training_run(tmp_path, 1, {1000: [False, False, False, False], 2000: [True, True, False, False]})]
     steps = rr_vs_steps.curve(runs, resamples=500)
     assert [s["step"] for s in steps] == [1000, 2000]
     last = steps[1]
@@ -103,8 +103,8 @@ def test_the_curve_has_each_common_step_with_seeds_interval_and_the_failed_pairs
 
 
 def test_a_step_missing_from_one_seed_is_left_out(tmp_path: Path) -> None:
-    runs = [_training_run(tmp_path, 0, {1000: [True], 2000: [True]}, 2000),
-            _training_run(tmp_path, 1, {1000: [False]}, None)]
+    runs = [_training_run(tmp_path, 0, {1000: [True], 2000: [True]}),
+            _training_run(tmp_path, 1, {1000: [False], 2000: None})]
     assert [s["step"] for s in rr_vs_steps.curve(runs, resamples=0)] == [1000]
 
 

@@ -19,3 +19,8 @@ model:
     # high inlier ratio, and 100 per pair halved RR
     mutual: true
     max_correspondences: 1000
+data:
+  max_pairs:
+    # every test pair (redkitchen: 98): one pair is one RR point on 32, and the rows the tables compare differ
+    # by a few
+    test: null
