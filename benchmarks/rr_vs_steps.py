@@ -4,7 +4,7 @@
         [--set KEY=VALUE ...]
 
 Each RUN_DIR is a ``dmm-align train`` folder (one per seed of one preset and budget) trained with milestone
-checkpoints, ``callbacks=milestones`` (RUN_DIR/milestones/epoch=E-step=N.ckpt every 1000 steps), e.g.
+checkpoints, ``callbacks=milestones`` (RUN_DIR/milestones/step-N.ckpt every 1000 steps), e.g.
 
     dmm-align train experiment=bench_redkitchen_long model=matr_baseline data=redkitchen \\
         data.raw_root=<the 7-Scenes redkitchen sample> callbacks=milestones seed=0 hydra.run.dir=RUN_DIR
@@ -45,7 +45,7 @@ OUT = ROOT / "benchmarks" / "results" / "rr_vs_steps"
 METRICS = ("IR", "FMR", "RR", "PIR")
 EVAL_KEYS = ("experiment", "data", "seed", "scale", "protocol")
 """Override keys of a training run that its milestones' evaluations repeat (the test data and protocol)."""
-MILESTONE = re.compile(r"step=(\d+)(?:-v\d+)?\.ckpt$")
+MILESTONE = re.compile(r"step[=-](\d+)(?:-v\d+)?\.ckpt$")
 
 
 def milestones(run_dir: Path) -> dict[int, Path]:
@@ -100,7 +100,7 @@ def pending_evaluations(run_dirs: Sequence[Path], extra: Sequence[str] = ()) -> 
             if _is_done(folder, checkpoint):
                 continue
             commands.append((folder, [sys.executable, "-m", "dmm_align.cli.main", "eval", *overrides,
-                                      f"ckpt_path={checkpoint}", f"hydra.run.dir={folder}", "logger=none",
+                                      f"ckpt_path='{checkpoint}'", f"hydra.run.dir={folder}", "logger=none",
                                       "trainer.enable_progress_bar=false"]))
     return commands
 

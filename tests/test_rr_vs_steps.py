@@ -75,7 +75,7 @@ def test_only_untested_milestones_are_evaluated(tmp_path: Path) -> None:
     command = pending[0][1]
     assert command[command.index("eval") + 1:] == [
         "experiment=bench_redkitchen_long", "data=redkitchen", "data.raw_root=/data/redkitchen", "seed=0",
-        "data.max_pairs.test=null", f"ckpt_path={run / 'milestones' / 'epoch=0-step=3000.ckpt'}",
+        "data.max_pairs.test=null", f"ckpt_path='{run / 'milestones' / 'epoch=0-step=3000.ckpt'}'",
         f"hydra.run.dir={run / 'steps' / 'step-3000'}", "logger=none", "trainer.enable_progress_bar=false"]
     # a checkpoint rewritten after its test is tested again
     os.utime(run / "milestones" / "epoch=0-step=1000.ckpt")
@@ -116,6 +116,7 @@ def test_callbacks_milestones_keeps_a_checkpoint_every_1000_steps_in_training_on
 
     cfg = compose("train", ["callbacks=milestones", "paths.run_dir=/tmp/run-x", "logger=none"])
     assert cfg.callbacks.milestones.every_n_train_steps == 1000 and "metrics" in cfg.callbacks
+    assert rr_vs_steps.MILESTONE.search(cfg.callbacks.milestones.filename.format(step=2000) + ".ckpt").group(1) == "2000"
     kept = [c for c in _callbacks(cfg, training=True) if isinstance(c, ModelCheckpoint)]
     assert sorted(str(c.dirpath) for c in kept) == ["/tmp/run-x/checkpoints", "/tmp/run-x/milestones"]
     assert not any(isinstance(c, ModelCheckpoint) for c in _callbacks(cfg, training=False))
