@@ -137,22 +137,26 @@ def _median(values: list[float]) -> float | None:
     return float(np.median(values)) if values else None
 
 
-def failure_profile(pairs: list[dict[str, Any]]) -> dict[str, Any]:
-    """Median PIR, IR, correspondences and inliers (IR x correspondences) of the registered and the failed
-    pairs (all seeds pooled): which of coarse precision, fine precision or the count separates them."""
+def failure_profile(pairs: list[dict[str, Any]], rmse_m: float) -> dict[str, Any]:
+    """Median PIR, IR, correspondences, inliers (IR x correspondences) and RMSE of the registered and the failed
+    pairs (all seeds pooled), and how many failed pairs missed by less than the RMSE threshold again
+    (``near_misses``: RMSE < 2 ``rmse_m``): which of coarse precision, fine precision, the count or the pose's
+    precision separates them."""
     profile: dict[str, Any] = {}
     for side, keep in (("registered", True), ("failed", False)):
         rows = [row for row in pairs if bool(row["registered"]) == keep]
-        ir = [float(row["IR"]) for row in rows if row.get("IR") is not None]
-        counts = [float(row["correspondences"]) for row in rows]
-        inliers = [float(row["IR"]) * float(row["correspondences"]) for row in rows if row.get("IR") is not None]
+        with_ir = [row for row in rows if row.get("IR") is not None]
+        rmse = [float(row["RMSE"]) for row in rows if row.get("RMSE") is not None]
         profile[side] = {
             "pairs": len(rows),
             "PIR": _median([float(row["PIR"]) for row in rows if row.get("PIR") is not None]),
-            "IR": _median(ir),
-            "correspondences": _median(counts),
-            "inliers": _median(inliers),
+            "IR": _median([float(row["IR"]) for row in with_ir]),
+            "correspondences": _median([float(row["correspondences"]) for row in rows]),
+            "inliers": _median([float(row["IR"]) * float(row["correspondences"]) for row in with_ir]),
+            "RMSE": _median(rmse),
         }
+    failed_rmse = [float(row["RMSE"]) for row in pairs if not row["registered"] and row.get("RMSE") is not None]
+    profile["failed"]["near_misses"] = sum(value < 2 * rmse_m for value in failed_rmse)
     return profile
 
 
@@ -164,8 +168,10 @@ def step_summary(step: int, folders: Sequence[Path], resamples: int) -> dict[str
     per_seed = {metric: [] for metric in METRICS}
     pairs: list[dict[str, Any]] = []
     runs = []
+    thresholds = set()
     for folder in folders:
         document = read_metrics_json(folder / "metrics.json")
+        thresholds.add(float(document["thresholds"]["rmse_m"]))
         for metric in METRICS:
             per_seed[metric].append(document["overall"].get(metric))
         pairs.extend(row for _, row in iter_pairs_jsonl(folder / document["pairs"]))
@@ -177,7 +183,9 @@ def step_summary(step: int, folders: Sequence[Path], resamples: int) -> dict[str
                            "std": float(np.std(finite, ddof=1)) if len(finite) > 1 else None}
     interval = bootstrap_interval(runs, "RR", resamples=resamples) if resamples > 0 else None
     summary["RR"]["interval"] = list(interval) if interval is not None else None
-    summary["profile"] = failure_profile(pairs)
+    if len(thresholds) != 1:
+        raise SystemExit(f"error: step {step}: the seeds' tests used different RMSE thresholds {sorted(thresholds)}")
+    summary["profile"] = failure_profile(pairs, thresholds.pop())
     return summary
 
 
@@ -225,9 +233,12 @@ def markdown(records: list[dict[str, Any]]) -> str:
             for side in ("registered", "failed"):
                 p = step["profile"][side]
                 rows.append([str(step["step"]), side, str(p["pairs"]), _pct(p["PIR"]), _pct(p["IR"]),
-                             _number(p["correspondences"]), _number(p["inliers"])])
-        parts += ["What separates the failed pairs (medians):", "",
-                  markdown_table(["step", "pairs", "count", "PIR", "IR", "correspondences", "inliers"], rows), ""]
+                             _number(p["correspondences"]), _number(p["inliers"]), _number(p["RMSE"], 3),
+                             str(p.get("near_misses", ""))])
+        parts += ["What separates the failed pairs (medians; near misses: failed pairs with RMSE under twice the "
+                  "threshold):", "",
+                  markdown_table(["step", "pairs", "count", "PIR", "IR", "correspondences", "inliers", "RMSE m",
+                                  "near misses"], rows), ""]
     return "\n".join(parts).rstrip() + "\n"
 
 

@@ -93,13 +93,17 @@ def test_the_curve_has_each_common_step_with_seeds_interval_and_the_failed_pairs
     assert low <= 0.625 <= high and high - low > 0
     assert last["num_pairs"] == 4 and last["seeds"] == 2
     profile = last["profile"]
-    assert profile["registered"] == {"pairs": 5, "PIR": 0.5, "IR": 0.3, "correspondences": 100.0, "inliers": 30.0}
-    assert profile["failed"] == {"pairs": 3, "PIR": 0.25, "IR": 0.02, "correspondences": 50.0, "inliers": 1.0}
+    assert profile["registered"] == {"pairs": 5, "PIR": 0.5, "IR": 0.3, "correspondences": 100.0, "inliers": 30.0,
+                                     "RMSE": 0.01}
+    assert profile["failed"] == {"pairs": 3, "PIR": 0.25, "IR": 0.02, "correspondences": 50.0, "inliers": 1.0,
+                                 "RMSE": 0.5, "near_misses": 0}
+    assert rr_vs_steps.failure_profile([{"registered": False, "RMSE": 0.15, "IR": None, "PIR": None,
+                                         "correspondences": 3}], 0.1)["failed"]["near_misses"] == 1
     record = {"name": "kitchen matr", "seeds": [0, 1], "num_pairs": 4, "steps": steps, "trained_at": "abc1234",
               "git_commit": "def5678", "machine": "a CPU", "command": "python benchmarks/rr_vs_steps.py ..."}
     text = rr_vs_steps.markdown([record])
     assert "## kitchen matr" in text and "| 2000 | 19.5 | 100.0 | 62.5 (75.0 / 50.0) |" in text
-    assert "| 1000 | failed | 7 | 25.0 | 2.0 | 50 | 1 |" in text
+    assert "| 1000 | failed | 7 | 25.0 | 2.0 | 50 | 1 | 0.500 | 0 |" in text
 
 
 def test_a_step_missing_from_one_seed_is_left_out(tmp_path: Path) -> None:
