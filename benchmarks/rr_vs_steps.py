@@ -237,7 +237,7 @@ def markdown(records: list[dict[str, Any]]) -> str:
                              str(p.get("near_misses", ""))])
         parts += ["What separates the failed pairs (medians; near misses: failed pairs with RMSE under twice the "
                   "threshold):", "",
-                  markdown_table(["step", "pairs", "count", "PIR", "IR", "correspondences", "inliers", "RMSE m",
+                  markdown_table(["step", "side", "pairs", "PIR", "IR", "correspondences", "inliers", "RMSE m",
                                   "near misses"], rows), ""]
     return "\n".join(parts).rstrip() + "\n"
 
