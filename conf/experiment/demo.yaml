@@ -19,9 +19,10 @@ defaults:
 task_name: demo
 trainer:
   max_steps: 1000
-  # no validation during training; the final weights are validated (on a few pairs) when training stops
+  # no validation: the demo tests its final weights beside chance
   check_val_every_n_epoch: null
   val_check_interval: 1000000
+  limit_val_batches: 0
 model:
   extraction:
     mutual: true
