@@ -25,9 +25,7 @@ correspondence count and inlier count (IR x count). Appends to ``benchmarks/resu
 from __future__ import annotations
 
 import argparse
-import os
 import re
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -40,6 +38,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import (  # noqa: E402
     ROOT, add_allow_dirty, append_record, machine_info, markdown_table, require_committed_code,
 )
+
+from dmm_align.cli.evaluations import EVAL_LOG, run_evaluations  # noqa: E402
 
 OUT = ROOT / "benchmarks" / "results" / "rr_vs_steps"
 METRICS = ("IR", "FMR", "RR", "PIR")
@@ -89,48 +89,19 @@ def _is_done(folder: Path, checkpoint: Path) -> bool:
     return metrics.is_file() and metrics.stat().st_mtime > checkpoint.stat().st_mtime
 
 
-def pending_evaluations(run_dirs: Sequence[Path], extra: Sequence[str] = ()) -> list[tuple[Path, list[str]]]:
-    """``(folder, dmm-align eval command)`` of each milestone not yet tested; ``extra``: overrides after the
+def pending_evaluations(run_dirs: Sequence[Path], extra: Sequence[str] = ()) -> dict[Path, list[str]]:
+    """``{folder: dmm-align eval overrides}`` of each milestone not yet tested; ``extra``: overrides after the
     run's own."""
-    commands = []
+    commands = {}
     for run_dir in run_dirs:
         overrides = [*eval_overrides(run_dir), *extra]
         for step, checkpoint in milestones(run_dir).items():
             folder = run_dir / "steps" / f"step-{step}"
             if _is_done(folder, checkpoint):
                 continue
-            commands.append((folder, [sys.executable, "-m", "dmm_align.cli.main", "eval", *overrides,
-                                      f"ckpt_path='{checkpoint}'", f"hydra.run.dir={folder}", "logger=none",
-                                      "trainer.enable_progress_bar=false"]))
+            commands[folder] = [*overrides, f"ckpt_path='{checkpoint}'", f"hydra.run.dir={folder}", "logger=none",
+                                "trainer.enable_progress_bar=false"]
     return commands
-
-
-def run_concurrently(commands: list[tuple[Path, list[str]]], jobs: int) -> None:
-    """Runs the commands, ``jobs`` at a time, each with its share of the cores; output to FOLDER/eval.log.
-
-    Raises:
-        SystemExit: an evaluation failed (naming its log).
-    """
-    threads = max(1, (os.cpu_count() or 1) // jobs)
-    env = {**os.environ, "OMP_NUM_THREADS": str(threads)}
-    queue, running = list(commands), []
-    done = 0
-    while queue or running:
-        while queue and len(running) < jobs:
-            folder, command = queue.pop(0)
-            folder.mkdir(parents=True, exist_ok=True)
-            with (folder / "eval.log").open("w") as log:
-                running.append((folder, subprocess.Popen(command, env=env, stdout=log, stderr=subprocess.STDOUT)))
-        time.sleep(1.0)
-        for folder, process in list(running):
-            code = process.poll()
-            if code is None:
-                continue
-            running.remove((folder, process))
-            if code != 0:
-                raise SystemExit(f"error: the evaluation in {folder} failed (exit code {code}); see {folder / 'eval.log'}")
-            done += 1
-            print(f"[{done}/{len(commands)}] {folder}", flush=True)
 
 
 def _median(values: list[float]) -> float | None:
@@ -273,7 +244,9 @@ def main(argv: list[str] | None = None) -> int:
             raise SystemExit(f"error: --set {override!r}: expected KEY=VALUE")
     commands = pending_evaluations(args.runs, args.overrides)
     print(f"{len(commands)} milestone evaluations to run, {args.jobs} at a time", flush=True)
-    run_concurrently(commands, args.jobs)
+    failed = run_evaluations(commands, args.jobs, progress=True)
+    if failed:
+        raise SystemExit("error: evaluations failed; see " + ", ".join(str(folder / EVAL_LOG) for folder in failed))
     steps = curve(args.runs, args.resamples)
     if not steps:
         raise SystemExit("error: the runs have no step in common with test metrics")

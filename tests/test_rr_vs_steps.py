@@ -71,15 +71,14 @@ def test_the_evaluations_repeat_the_runs_data_and_protocol_only(tmp_path: Path) 
 def test_only_untested_milestones_are_evaluated(tmp_path: Path) -> None:
     run = _training_run(tmp_path, 0, {1000: [True, False], 2000: [True, True], 3000: None})
     pending = rr_vs_steps.pending_evaluations([run], ["data.max_pairs.test=null"])
-    assert [folder for folder, _ in pending] == [run / "steps" / "step-3000"]
-    command = pending[0][1]
-    assert command[command.index("eval") + 1:] == [
+    assert list(pending) == [run / "steps" / "step-3000"]
+    assert pending[run / "steps" / "step-3000"] == [
         "experiment=bench_redkitchen_long", "data=redkitchen", "data.raw_root=/data/redkitchen", "seed=0",
         "data.max_pairs.test=null", f"ckpt_path='{run / 'milestones' / 'epoch=0-step=3000.ckpt'}'",
         f"hydra.run.dir={run / 'steps' / 'step-3000'}", "logger=none", "trainer.enable_progress_bar=false"]
     # a checkpoint rewritten after its test is tested again
     os.utime(run / "milestones" / "epoch=0-step=1000.ckpt")
-    assert run / "steps" / "step-1000" in [folder for folder, _ in rr_vs_steps.pending_evaluations([run])]
+    assert run / "steps" / "step-1000" in rr_vs_steps.pending_evaluations([run])
 
 
 def test_the_curve_has_each_common_step_with_seeds_interval_and_the_failed_pairs_profile(tmp_path: Path) -> None:
@@ -124,3 +123,17 @@ def test_callbacks_milestones_keeps_a_checkpoint_every_1000_steps_in_training_on
     kept = [c for c in _callbacks(cfg, training=True) if isinstance(c, ModelCheckpoint)]
     assert sorted(str(c.dirpath) for c in kept) == ["/tmp/run-x/checkpoints", "/tmp/run-x/milestones"]
     assert not any(isinstance(c, ModelCheckpoint) for c in _callbacks(cfg, training=False))
+
+
+def test_evaluations_run_at_most_at_once_and_report_the_failed(tmp_path: Path, monkeypatch) -> None:
+    from dmm_align.cli import evaluations
+
+    # a stand-in for dmm-align eval: records when it ran, fails on "fail"
+    script = ("import sys, time; start = time.time(); time.sleep(0.5); "
+              "print(start, time.time()); sys.exit(1 if sys.argv[-1] == 'fail' else 0)")
+    monkeypatch.setattr(evaluations, "eval_command", lambda overrides: [sys.executable, "-c", script, *overrides])
+    jobs = {tmp_path / name: [name] for name in ("a", "b", "fail")}
+    assert evaluations.run_evaluations(jobs, at_once=2) == [tmp_path / "fail"]
+    spans = {name: [float(v) for v in (tmp_path / name / evaluations.EVAL_LOG).read_text().split()]
+             for name in ("a", "b", "fail")}
+    assert spans["fail"][0] >= min(spans["a"][1], spans["b"][1])  # the third started when one of two ended

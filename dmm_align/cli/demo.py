@@ -5,12 +5,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import subprocess
 import sys
 import time
 from pathlib import Path
 from typing import Any
+
+from dmm_align.cli.evaluations import EVAL_LOG, run_evaluations
 
 __all__ = ["add_parser", "run_demo", "demo_rows"]
 
@@ -52,36 +53,6 @@ def _command(task: str, overrides: list[str]) -> list[str]:
 
 def _dmm_align(task: str, overrides: list[str]) -> int:
     return subprocess.run(_command(task, overrides), check=False).returncode
-
-
-def _threads_each(processes: int) -> int:
-    """Torch threads for each of ``processes`` concurrent evaluations: the cores shared out, at least one."""
-    return max(1, (os.cpu_count() or 1) // processes)
-
-
-EVAL_LOG = "eval.log"
-
-
-def _evaluate_concurrently(jobs: dict[Path, list[str]]) -> list[Path]:
-    """Runs ``dmm-align eval OVERRIDES`` once per run folder at the same time, the cores shared out between
-    them, each writing its output to FOLDER/eval.log.
-
-    An evaluation at batch size 1 (one pair's forward pass, then its RANSAC) keeps few cores busy, so two of
-    them side by side take about as long as the slower one alone.
-
-    Returns:
-        The run folders whose evaluation failed.
-    """
-    if not jobs:
-        return []
-    env = {**os.environ, "OMP_NUM_THREADS": str(_threads_each(len(jobs)))}
-    running = {}
-    for folder, overrides in jobs.items():
-        folder.mkdir(parents=True, exist_ok=True)
-        with (folder / EVAL_LOG).open("w") as log:
-            running[folder] = subprocess.Popen(_command("eval", overrides), env=env, stdout=log,
-                                               stderr=subprocess.STDOUT)
-    return [folder for folder, process in running.items() if process.wait() != 0]
 
 
 def _newer_than(results: Path, checkpoint: Path) -> bool:
@@ -126,7 +97,7 @@ def run_demo(args: argparse.Namespace) -> int:
     if jobs:
         print(f"testing the model and chance side by side: {', '.join(str(f / EVAL_LOG) for f in jobs)}",
               flush=True)
-    failed = _evaluate_concurrently(jobs)
+    failed = run_evaluations(jobs, at_once=max(len(jobs), 1))
     for folder in failed:
         tail = (folder / EVAL_LOG).read_text(errors="replace").splitlines()[-15:]
         print(f"dmm-align demo: the evaluation in {folder} failed; the end of {folder / EVAL_LOG}:",
