@@ -109,6 +109,7 @@ def load_model_from_checkpoint(
         raise CheckpointError(f"{path}: the stored model config does not build here: {error}") from error
     _load_weights(model, state_dict, path)
     model.run_config = config
+    model.trained_steps = int(checkpoint.get("global_step", 0))
     return model.eval()
 
 

@@ -7,7 +7,7 @@ import importlib.util
 import json
 import math
 import sys
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from types import ModuleType, SimpleNamespace
 from typing import Any
@@ -182,6 +182,35 @@ def test_pairs_without_patches_extra_poses_or_seed(tmp_path: Path) -> None:
     assert [list(l) for l in lines] == [list(PAIR_KEYS)] * 2  # no extra_poses key without further poses
     assert all(l["PIR"] is None and l["patch_pairs"] is None and l["seed"] is None for l in lines)
     assert [l["registered"] for l in lines] == [True, False]
+
+
+def test_metrics_json_has_the_mean_diagnostics_over_the_pairs_where_defined(tmp_path: Path) -> None:
+    nan = torch.tensor(float("nan"))
+    steps = [
+        replace(make_step(SPECS[:2]), diagnostics={"fine_top1": torch.tensor(0.5), "never": nan}),
+        replace(make_step(SPECS[2:3]), diagnostics={"fine_top1": torch.tensor(0.2), "never": nan}),
+        replace(make_step(SPECS[3:]), diagnostics={"fine_top1": nan, "never": nan}),
+    ]
+    run_test_epoch(tmp_path, steps)
+    document = read_metrics_json(tmp_path / "metrics.json")
+    # batch means weighted by their pairs; the pair where it is undefined is left out
+    assert document["diagnostics"]["fine_top1"] == pytest.approx((2 * 0.5 + 0.2) / 3)
+    assert document["diagnostics"]["never"] is None
+    run_test_epoch(tmp_path / "none", [make_step(SPECS)])
+    assert "diagnostics" not in read_metrics_json(tmp_path / "none" / "metrics.json")
+    (tmp_path / "bad.json").write_text(json.dumps(document | {"diagnostics": {"fine_top1": "high"}}))
+    with pytest.raises(ValueError, match="bad.json: diagnostics"):
+        read_metrics_json(tmp_path / "bad.json")
+
+
+def test_pairs_of_loaded_weights_carry_the_checkpoint_step(tmp_path: Path) -> None:
+    callback = RegistrationMetricsCallback(write_dir=str(tmp_path))
+    trainer = SimpleNamespace(sanity_checking=False, is_global_zero=True, global_step=0)  # an evaluation's
+    module = FakeModule(0)
+    module.trained_steps = 3000
+    callback.on_test_batch_end(trainer, module, make_step(SPECS), None, 0)
+    callback.on_test_epoch_end(trainer, module)
+    assert {line["step"] for line in read_pairs_jsonl(tmp_path / PAIRS_FILE)} == {3000}
 
 
 def test_metric_keeps_pair_rows_until_reset() -> None:

@@ -131,7 +131,8 @@ def test_evaluations_run_at_most_at_once_and_report_the_failed(tmp_path: Path, m
     # a stand-in for dmm-align eval: records when it ran, fails on "fail"
     script = ("import sys, time; start = time.time(); time.sleep(0.5); "
               "print(start, time.time()); sys.exit(1 if sys.argv[-1] == 'fail' else 0)")
-    monkeypatch.setattr(evaluations, "eval_command", lambda overrides: [sys.executable, "-c", script, *overrides])
+    monkeypatch.setattr(evaluations, "child_command",
+                        lambda task, overrides: [sys.executable, "-c", script, *overrides])
     jobs = {tmp_path / name: [name] for name in ("a", "b", "fail")}
     assert evaluations.run_evaluations(jobs, at_once=2) == [tmp_path / "fail"]
     spans = {name: [float(v) for v in (tmp_path / name / evaluations.EVAL_LOG).read_text().split()]

@@ -1,4 +1,5 @@
-"""``dmm-align eval`` runs as child processes, several at a time, the cores shared out between them."""
+"""``dmm-align`` child processes (evaluations, training runs), several at a time, the cores shared out between
+them."""
 
 from __future__ import annotations
 
@@ -8,31 +9,36 @@ import sys
 import time
 from pathlib import Path
 
-__all__ = ["EVAL_LOG", "eval_command", "run_evaluations"]
+__all__ = ["EVAL_LOG", "child_command", "eval_command", "run_children", "run_evaluations"]
 
 EVAL_LOG = "eval.log"
 """Where each evaluation's output goes, in its run folder."""
 
 
+def child_command(task: str, overrides: list[str]) -> list[str]:
+    """``dmm-align TASK OVERRIDES`` as its own process (Hydra owns a process's config state)."""
+    return [sys.executable, "-m", "dmm_align.cli.main", task, *overrides]
+
+
 def eval_command(overrides: list[str]) -> list[str]:
-    """``dmm-align eval OVERRIDES`` as its own process (Hydra owns a process's config state)."""
-    return [sys.executable, "-m", "dmm_align.cli.main", "eval", *overrides]
+    """``dmm-align eval OVERRIDES`` as its own process."""
+    return child_command("eval", overrides)
 
 
-def run_evaluations(jobs: dict[Path, list[str]], at_once: int, progress: bool = False) -> list[Path]:
-    """Runs ``dmm-align eval OVERRIDES`` per run folder, ``at_once`` at a time, each with ``OMP_NUM_THREADS``
-    its share of the cores and its output in FOLDER/eval.log.
-
-    An evaluation at batch size 1 (one pair's forward pass, then its RANSAC) keeps few cores busy, so two of
-    them side by side take about as long as the slower one alone.
+def run_children(task: str, jobs: dict[Path, list[str]], at_once: int, log_name: str,
+                 progress: bool = False) -> list[Path]:
+    """Runs ``dmm-align TASK OVERRIDES`` per run folder, ``at_once`` at a time, each with ``OMP_NUM_THREADS``
+    its share of the cores (the cores over ``min(at_once, len(jobs))``) and its output in FOLDER/LOG_NAME.
 
     Args:
-        jobs: run folder -> the evaluation's overrides (``hydra.run.dir`` among them).
-        at_once: evaluations running together (>= 1).
-        progress: print a line per finished evaluation.
+        task: the ``dmm-align`` command (``eval``, ``train``).
+        jobs: run folder -> the command's overrides (``hydra.run.dir`` among them).
+        at_once: commands running together (>= 1).
+        log_name: the file in each run folder that takes the command's output.
+        progress: print a line per finished command.
 
     Returns:
-        The run folders whose evaluation failed (the others ran to the end).
+        The run folders whose command failed (the others ran to the end).
     """
     if at_once < 1:
         raise ValueError(f"at_once must be >= 1, got {at_once}")
@@ -42,8 +48,8 @@ def run_evaluations(jobs: dict[Path, list[str]], at_once: int, progress: bool = 
         while queue and len(running) < at_once:
             folder, overrides = queue.pop(0)
             folder.mkdir(parents=True, exist_ok=True)
-            with (folder / EVAL_LOG).open("w") as log:
-                running.append((folder, subprocess.Popen(eval_command(overrides), env=env, stdout=log,
+            with (folder / log_name).open("w") as log:
+                running.append((folder, subprocess.Popen(child_command(task, overrides), env=env, stdout=log,
                                                          stderr=subprocess.STDOUT)))
         time.sleep(0.2)
         for folder, process in list(running):
@@ -57,3 +63,15 @@ def run_evaluations(jobs: dict[Path, list[str]], at_once: int, progress: bool = 
                 state = "failed" if process.returncode != 0 else "done"
                 print(f"[{done}/{len(jobs)}] {folder}: {state}", flush=True)
     return failed
+
+
+def run_evaluations(jobs: dict[Path, list[str]], at_once: int, progress: bool = False) -> list[Path]:
+    """Runs ``dmm-align eval OVERRIDES`` per run folder (:func:`run_children`, output in FOLDER/eval.log).
+
+    An evaluation at batch size 1 (one pair's forward pass, then its RANSAC) keeps few cores busy, so two of
+    them side by side take about as long as the slower one alone.
+
+    Returns:
+        The run folders whose evaluation failed (the others ran to the end).
+    """
+    return run_children("eval", jobs, at_once, EVAL_LOG, progress)

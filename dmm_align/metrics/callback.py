@@ -7,6 +7,7 @@ from pathlib import Path
 from typing import Any
 
 import lightning as L
+import torch
 
 from dmm_align.metrics.registration import THRESHOLD_PRESETS, get_thresholds
 from dmm_align.metrics.report import (
@@ -45,6 +46,11 @@ class RegistrationMetricsCallback(L.Callback):
     :meth:`summary_for`) and the test epoch writes it into ``metrics.json`` under ``extra_poses``. Every step
     output of a stage's epoch must carry the same keys, so that each pose is measured on the same pairs.
 
+    The steps' diagnostics (``StepOutput.diagnostics``, e.g. ``fine_top1``) are averaged over the pairs of
+    the epoch, each over the pairs where it is finite (summed over ranks); the means are kept in
+    :attr:`diagnostics` (``[stage]``) and the test epoch writes them into ``metrics.json`` under
+    ``diagnostics``.
+
     Args:
         thresholds: a threshold preset name (``"matr"``, ``"diff2i2p"``) or ``{inlier_m, fmr_ratio, rmse_m}``
             (the config passes the ``protocol`` node's).
@@ -75,6 +81,9 @@ class RegistrationMetricsCallback(L.Callback):
         self.summaries: dict[str, RegistrationSummary] = {}
         self.extra_summaries: dict[str, dict[str, RegistrationSummary]] = {}
         self.test_pairs: list[dict[str, Any]] = []  # the pairs.jsonl rows of the last test epoch
+        self.diagnostics: dict[str, dict[str, float | None]] = {}
+        # per stage, per diagnostic: [sum over pairs, pairs where it was finite] of the running epoch
+        self._diagnostic_sums: dict[str, dict[str, list[float]]] = {}
         self._metrics: dict[str, RegistrationMetrics] = {}
         # per stage, one metric per further pose key; kept across epochs (reset at each epoch end like the
         # main one), so "seen this epoch" is a metric with updates
@@ -142,11 +151,36 @@ class RegistrationMetricsCallback(L.Callback):
         keys = self._extra_keys(outputs)
         self._check_extra_keys(stage, keys, main.update_count)  # before any update: no half-counted step
         main.update(outputs)
+        self._add_diagnostics(stage, outputs)
         extras = self._extra_metrics.setdefault(stage, {})
         for key in keys:
             if key not in extras:
                 extras[key] = self._new_metric(key)
             self._on_device(extras[key], pl_module).update(outputs)
+
+    def _add_diagnostics(self, stage: str, outputs: StepOutput) -> None:
+        """Adds a step's diagnostics, each a mean over its batch, weighted by the batch size."""
+        sums = self._diagnostic_sums.setdefault(stage, {})
+        size = outputs.batch.batch_size
+        for name, value in outputs.diagnostics.items():
+            entry = sums.setdefault(name, [0.0, 0])
+            value = float(value)
+            if value == value and abs(value) != float("inf"):
+                entry[0] += value * size
+                entry[1] += size
+
+    def _finish_diagnostics(self, stage: str, trainer: L.Trainer) -> dict[str, float | None]:
+        """``{name: mean over the epoch's pairs}`` (None where never finite), summed over ranks; resets."""
+        sums = self._diagnostic_sums.pop(stage, {})
+        means: dict[str, float | None] = {}
+        for name in sorted(sums):  # the same order on every rank: one reduce per name
+            totals = torch.tensor(sums[name], dtype=torch.float64)
+            strategy = getattr(trainer, "strategy", None)
+            if strategy is not None and getattr(trainer, "world_size", 1) > 1:
+                totals = strategy.reduce(totals.to(strategy.root_device), reduce_op="sum").cpu()
+            total, count = totals.tolist()
+            means[name] = total / count if count > 0 else None
+        return means
 
     def _finish(
         self, stage: str, trainer: L.Trainer, pl_module: L.LightningModule
@@ -159,12 +193,12 @@ class RegistrationMetricsCallback(L.Callback):
         metric.reset()
         extras, extra_rows = self._finish_extras(stage)
         slot = "sanity_check" if trainer.sanity_checking else stage
+        self.diagnostics[slot] = self._finish_diagnostics(stage, trainer)
         self.summaries[slot] = summary
         # replaced as a whole: a pose the model no longer returns must not linger from an earlier epoch
         self.extra_summaries[slot] = extras
         if slot == "test":
-            self.test_pairs = pairs_file_rows(rows, extra_rows, _run_seed(pl_module),
-                                              getattr(trainer, "global_step", None))
+            self.test_pairs = pairs_file_rows(rows, extra_rows, _run_seed(pl_module), _weights_step(trainer, pl_module))
         logs = {f"{stage}/{name}": value for name, value in summary["overall"].items() if value is not None}
         logs |= _extra_logs(stage, extras)
         if logs:
@@ -222,7 +256,7 @@ class RegistrationMetricsCallback(L.Callback):
         write_pairs_jsonl(self.write_dir / PAIRS_FILE, self.test_pairs)
         write_metrics_json(self.write_dir / "metrics.json", summary, split="test", pose_source=source,
                            data_skips=skips("test") if skips is not None else None, extra_poses=extras,
-                           pairs=PAIRS_FILE)
+                           pairs=PAIRS_FILE, diagnostics=self.diagnostics.get("test"))
         write_metrics_markdown(self.write_dir / "metrics.md", summary, split="test", pose_source=source,
                                extra_poses=extras)
 
@@ -235,6 +269,13 @@ def _extra_logs(stage: str, extras: Mapping[str, RegistrationSummary]) -> dict[s
         for name in EXTRA_POSE_METRICS
         if (value := summary["overall"][name]) is not None
     }
+
+
+def _weights_step(trainer: L.Trainer, pl_module: L.LightningModule) -> int | None:
+    """The training steps behind the tested weights: a loaded checkpoint's (an evaluation's trainer starts at
+    step 0), else the trainer's."""
+    trained = getattr(pl_module, "trained_steps", None)
+    return int(trained) if trained is not None else getattr(trainer, "global_step", None)
 
 
 def _run_seed(pl_module: L.LightningModule) -> int | None:

@@ -12,7 +12,8 @@ a Markdown table and a rich table.
      "pairs": "pairs.jsonl",
      "extra_poses": {key: {"pose_source": "dpnp",
                            "overall": {"RR", "RRE_deg", "RTE_m"},
-                           "per_scene": {scene: {"RR", "RRE_deg", "RTE_m"}}}}}
+                           "per_scene": {scene: {"RR", "RRE_deg", "RTE_m"}}}},
+     "diagnostics": {name: mean over the evaluated pairs}}
 
 ``data`` says what ``prepare`` skipped in the evaluated split's index (``on_bad_frame=skip``): the bad
 frames and the fragments they dropped, so a number computed on fewer pairs says so.
@@ -22,6 +23,11 @@ protocol pose (``StepOutput.extra_poses``, e.g. the hinge's differentiable PnP u
 evaluated on the same pairs and correspondences. Only the pose-dependent metrics are kept (IR, FMR and PIR
 are those of ``overall``); ``per_scene`` has the same scenes as the top level. The key is absent when the
 model produced no further pose, so such a file is the same as one written before the key existed.
+
+``diagnostics`` (optional, additive) holds the mean over the evaluated pairs of each diagnostic scalar the
+steps returned (``StepOutput.diagnostics``, e.g. the fine stage's ``fine_top1`` and its chance
+``fine_top1_chance``), each over the pairs where it is defined (null where it is defined on none). It is
+absent when the steps returned none.
 
 ``pairs`` (schema 2) names the per-pair file beside it, relative to the folder of ``metrics.json``. A
 document written without one (``metrics_val.json``: only the test epoch writes pairs) has no ``pairs`` key
@@ -89,11 +95,11 @@ EXTRA_POSE_PAIR_KEYS: tuple[str, ...] = ("RMSE", "RRE_deg", "RTE_m", "registered
 """What a ``pairs.jsonl`` line keeps of each further pose: the pose-dependent values."""
 _TOP_KEYS = (
     "schema", "split", "pose_source", "correspondences", "thresholds", "overall", "per_scene", "num_pairs",
-    "num_failed", "data", "pairs", "extra_poses",
+    "num_failed", "data", "pairs", "extra_poses", "diagnostics",
 )
 # absent from files written before they were recorded; extra_poses also from runs without further poses;
 # pairs from schema 1 (and so from every metrics_val.json)
-_OPTIONAL_KEYS = {"correspondences", "data", "pairs", "extra_poses"}
+_OPTIONAL_KEYS = {"correspondences", "data", "pairs", "extra_poses", "diagnostics"}
 _PERCENT = ("IR", "FMR", "RR", "PIR")
 EXTRA_POSE_METRICS: tuple[str, ...] = ("RR", "RRE_deg", "RTE_m")
 """The metrics ``extra_poses`` reports per pose: those that depend on the pose (IR, FMR, PIR do not)."""
@@ -143,12 +149,14 @@ def summary_to_dict(
     data_skips: Mapping[str, list[str]] | None = None,
     extra_poses: Mapping[str, Mapping[str, Any]] | None = None,
     pairs: str | None = None,
+    diagnostics: Mapping[str, float | None] | None = None,
 ) -> dict[str, Any]:
     """The ``metrics.json`` document of a summary (a :class:`RegistrationSummary` or such a document);
     ``data_skips`` (``{"skipped", "dropped"}`` messages, :meth:`PairDataModule.skips`) fills ``data``;
     ``extra_poses`` (``{key: summary}`` of the further poses, :func:`extra_poses_to_dict`) fills
     ``extra_poses``, which is left out when there is none (the document's own when None); ``pairs`` (the
-    per-pair file, relative to the document's folder; the document's own when None) makes it schema 2."""
+    per-pair file, relative to the document's folder; the document's own when None) makes it schema 2;
+    ``diagnostics`` (``{name: mean}``; the document's own when None) fills ``diagnostics``, left out when empty."""
     source = dict(summary)
     overall = {key: source["overall"].get(key) for key in METRIC_NAMES}
     per_scene = {
@@ -174,6 +182,10 @@ def summary_to_dict(
     extras = extra_poses if extra_poses is not None else source.get("extra_poses")
     if extras:  # absent rather than empty: a run without further poses writes the same file as before
         document["extra_poses"] = extra_poses_to_dict(extras)
+    means = diagnostics if diagnostics is not None else source.get("diagnostics")
+    if means:
+        document["diagnostics"] = {str(name): None if value is None else float(value)
+                                   for name, value in sorted(means.items())}
     return _clean(document)
 
 
@@ -208,6 +220,7 @@ def write_metrics_json(
     data_skips: Mapping[str, list[str]] | None = None,
     extra_poses: Mapping[str, Mapping[str, Any]] | None = None,
     pairs: str | None = None,
+    diagnostics: Mapping[str, float | None] | None = None,
 ) -> Path:
     """Writes ``metrics.json`` atomically (temporary file + ``os.replace``) and returns its path.
 
@@ -220,9 +233,10 @@ def write_metrics_json(
         extra_poses: ``{key: summary}`` of the further poses (``extra_poses`` in the file; none: no key).
         pairs: the per-pair file written beside it (:func:`write_pairs_jsonl`), relative to ``path``'s
             folder; the file is then schema 2 (none: schema 1, no ``pairs`` key).
+        diagnostics: ``{name: mean over the pairs}`` of the steps' diagnostics (none or empty: no key).
     """
     path = Path(path)
-    document = summary_to_dict(summary, split, pose_source, data_skips, extra_poses, pairs)
+    document = summary_to_dict(summary, split, pose_source, data_skips, extra_poses, pairs, diagnostics)
     _atomic_write(path, json.dumps(document, indent=2, allow_nan=False) + "\n")
     return path
 
@@ -242,6 +256,7 @@ def read_metrics_json(path: str | os.PathLike[str]) -> dict[str, Any]:
     if schema == 1 and "pairs" in document:
         raise ValueError(f"{path}: a schema-1 metrics.json has no 'pairs' key (schema 2 has)")
     _check_extra_poses(path, document.get("extra_poses"))
+    _check_diagnostics(path, document.get("diagnostics"))
     return document
 
 
@@ -329,6 +344,18 @@ def _check_extra_poses(path: str | os.PathLike[str], extras: Any) -> None:
     )
     if not entries_ok:
         raise ValueError(f"{path}: extra_poses must map each pose key to {{{', '.join(_EXTRA_POSE_KEYS)}}}")
+
+
+def _check_diagnostics(path: str | os.PathLike[str], diagnostics: Any) -> None:
+    """Raises ValueError unless ``diagnostics`` is None or ``{name: number or null}``."""
+    if diagnostics is None:
+        return
+    valid = isinstance(diagnostics, dict) and all(
+        value is None or (isinstance(value, (int, float)) and not isinstance(value, bool))
+        for value in diagnostics.values()
+    )
+    if not valid:
+        raise ValueError(f"{path}: diagnostics must map each name to a number or null")
 
 
 def _format(key: str, value: Any) -> str:

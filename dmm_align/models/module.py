@@ -106,6 +106,8 @@ class RegistrationModule(L.LightningModule):
         self.run_config: dict[str, Any] | None = None
         self.last_validated_step = -1
         self.initialized_from: str | None = None
+        # the training steps behind weights loaded from a checkpoint (its global_step); None while training
+        self.trained_steps: int | None = None
 
     @property
     def is_trainable(self) -> bool:
