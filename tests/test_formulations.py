@@ -297,11 +297,47 @@ def test_implicit_gradient_is_the_unrolled_one_once_converged(name: str, dtype: 
         loss = torch.where(torch.isfinite(log_assignment), log_assignment * upstream, 0.0).sum()
         gradients.append(torch.autograd.grad(loss, [x, *formulation.parameters()]))
         outputs.append(log_assignment)
-    assert torch.equal(outputs[0], outputs[1])  # the same iterations forward
+    # the same iterations forward, in scaling form for the implicit gradient: equal to rounding
     tolerance = 1e-5 if dtype == torch.float32 else 1e-10
+    real = torch.isfinite(outputs[0])
+    assert torch.equal(real, torch.isfinite(outputs[1]))
+    assert torch.allclose(outputs[0][real].exp(), outputs[1][real].exp(), rtol=0, atol=tolerance)
     for unrolled, implicit in zip(*gradients):
         assert torch.isfinite(implicit).all()
         assert (unrolled - implicit).norm() <= tolerance * unrolled.norm()
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_scaling_sinkhorn_is_the_log_space_one(dtype: torch.dtype) -> None:
+    from dmm_align.models.matching.formulations import large_negative, log_sinkhorn, scaling_sinkhorn
+
+    row_mask, col_mask = _masks(6, 12, 9, seed=7)  # a fully real pair, a fully padded one, random padding
+    neg = large_negative(dtype)
+    scores = 4.0 * torch.randn(6, 12, 9, dtype=dtype, generator=torch.Generator().manual_seed(7))
+    log_kernel = torch.where(row_mask[:, :, None] & col_mask[:, None, :], scores, neg)
+    rows, cols = row_mask.sum(1, keepdim=True).to(dtype), col_mask.sum(1, keepdim=True).to(dtype)
+    mass = torch.minimum(rows, cols).clamp_min(1)
+    log_mu = torch.where(row_mask, (mass / rows.clamp_min(1)).log(), neg)
+    log_nu = torch.where(col_mask, (mass / cols.clamp_min(1)).log(), neg)
+    for iterations in (1, 5, 100):
+        reference = log_sinkhorn(log_kernel, log_mu, log_nu, iterations)
+        scaled = scaling_sinkhorn(log_kernel, log_mu, log_nu, iterations)
+        assert scaled is not None and scaled.dtype == dtype and torch.isfinite(scaled).all()
+        real = row_mask[:, :, None] & col_mask[:, None, :]
+        atol = 1e-5 if dtype == torch.float32 else 1e-12
+        assert torch.allclose(scaled[real].exp(), reference[real].exp(), rtol=0, atol=atol)
+        assert (scaled[~real] < neg / 2).all()  # padding stays near large_negative, as in the log space
+
+
+def test_scaling_sinkhorn_gives_way_to_the_log_space_where_a_column_underflows() -> None:
+    from dmm_align.models.matching.formulations import scaling_sinkhorn, sinkhorn_without_graph, log_sinkhorn
+
+    # column 1 lies 2000 below column 0 in every row: exp underflows even in float64
+    log_kernel = torch.tensor([[[0.0, -2000.0], [0.5, -2000.0]]])
+    log_half = torch.full((1, 2), math.log(0.5))
+    assert scaling_sinkhorn(log_kernel, log_half, log_half, 10) is None
+    fallback = sinkhorn_without_graph(log_kernel, log_half, log_half, 10)
+    assert torch.equal(fallback, log_sinkhorn(log_kernel, log_half, log_half, 10))
 
 
 def test_implicit_gradient_passes_gradcheck_on_a_converged_plan() -> None:

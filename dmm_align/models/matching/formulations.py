@@ -211,13 +211,62 @@ def log_sinkhorn(log_kernel: Tensor, log_mu: Tensor, log_nu: Tensor, iterations:
     return log_kernel + log_u[:, :, None] + log_v[:, None, :]
 
 
+def scaling_sinkhorn(log_kernel: Tensor, log_mu: Tensor, log_nu: Tensor, iterations: int) -> Tensor | None:
+    """:func:`log_sinkhorn`'s iterations in scaling form (``u = mu / K v``, ``v = nu / K^T u``), in float64.
+
+    The same iterates as the log-space form, two batched matrix-vector products per iteration instead of two
+    log-sum-exps over the whole block (several times faster on a CPU). Each row of the kernel is divided by
+    its largest entry, so a row's sum never underflows; a column whose entries all lie more than about 700
+    below their rows' largest ones would, and then None is returned (the caller falls back to the log
+    space). The values agree with :func:`log_sinkhorn`'s to float32 rounding, not bit for bit.
+
+    Args and shapes as :func:`log_sinkhorn`.
+
+    Returns:
+        (P, R, C) log transport plan in ``log_kernel``'s dtype (padding finite, near
+        :func:`large_negative`), or None where the scaling form under- or overflows.
+    """
+    if iterations < 1:
+        return None
+    wide = torch.float64
+    kernel_log = log_kernel.detach().to(wide)
+    log_mu, log_nu = log_mu.detach().to(wide)[..., None], log_nu.detach().to(wide)[..., None]  # (P, R, 1), (P, C, 1)
+    row_max = kernel_log.amax(dim=2, keepdim=True)  # (P, R, 1)
+    kernel = torch.exp(kernel_log - row_max)  # (P, R, C), every row's largest entry 1
+    kernel_t = kernel.transpose(1, 2).contiguous()
+    mu, nu = log_mu.exp(), log_nu.exp()  # padding: 0
+    real_row, real_col = mu > 0, nu > 0
+    v = torch.ones_like(nu)
+    row_sums = torch.ones_like(mu)
+    for _ in range(iterations):
+        row_sums = torch.bmm(kernel, v)  # (P, R, 1)
+        u = torch.where(real_row, mu / row_sums, 0.0)  # a fully padded pair's rows sum to 0: 0 / 0 -> 0
+        v = torch.where(real_col, nu / torch.bmm(kernel_t, u), 0.0)  # (P, C, 1)
+    real_sums = row_sums[real_row]
+    if not (torch.isfinite(v).all() and torch.isfinite(real_sums).all() and bool((real_sums > 0).all())
+            and bool((v[real_col] > 0).all())):
+        return None
+    # log u and log v of the unshifted kernel; padding rows and columns keep their log marginals (finite)
+    log_u = torch.where(real_row, log_mu - row_sums.log(), log_mu) - row_max  # (P, R, 1)
+    log_v = torch.where(real_col, v.log(), log_nu)  # (P, C, 1)
+    return (kernel_log + log_u + log_v.transpose(1, 2)).to(log_kernel.dtype)
+
+
+def sinkhorn_without_graph(log_kernel: Tensor, log_mu: Tensor, log_nu: Tensor, iterations: int) -> Tensor:
+    """The balanced Sinkhorn's plan without an autograd graph: :func:`scaling_sinkhorn`, or
+    :func:`log_sinkhorn` where the scaling form under- or overflows."""
+    with torch.no_grad():
+        log_plan = scaling_sinkhorn(log_kernel, log_mu, log_nu, iterations)
+        return log_plan if log_plan is not None else log_sinkhorn(log_kernel, log_mu, log_nu, iterations)
+
+
 class _ImplicitLogSinkhorn(torch.autograd.Function):
     """:func:`log_sinkhorn`'s iterations without a graph; the gradient through the converged plan's optimality
     conditions instead of through the unrolled iterations (see :func:`log_sinkhorn_implicit`)."""
 
     @staticmethod
     def forward(ctx, log_kernel: Tensor, log_mu: Tensor, log_nu: Tensor, iterations: int) -> Tensor:
-        log_plan = log_sinkhorn(log_kernel, log_mu, log_nu, iterations)
+        log_plan = sinkhorn_without_graph(log_kernel, log_mu, log_nu, iterations)
         ctx.save_for_backward(log_plan, log_mu, log_nu)
         return log_plan
 
@@ -268,7 +317,8 @@ def _implicit_kernel_gradient(log_plan: Tensor, log_mu: Tensor, log_nu: Tensor, 
 def log_sinkhorn_implicit(log_kernel: Tensor, log_mu: Tensor, log_nu: Tensor, iterations: int) -> Tensor:
     """:func:`log_sinkhorn` with its gradient from the optimality conditions of the converged plan.
 
-    The forward pass is :func:`log_sinkhorn`'s, value for value; it keeps no graph of its iterations, and the
+    The forward pass runs :func:`log_sinkhorn`'s iterations in scaling form (:func:`sinkhorn_without_graph`:
+    its values to float32 rounding, several times faster); it keeps no graph of its iterations, and the
     backward pass is one batched (R + C) x (R + C) linear solve per patch pair (implicit differentiation,
     as in Eisenberger et al. 2022 and theseus) instead of the unrolled iterations' reverse pass. The two
     gradients agree as far as the iterations have converged. The marginals are treated as constants.
@@ -285,7 +335,7 @@ def log_sinkhorn_implicit(log_kernel: Tensor, log_mu: Tensor, log_nu: Tensor, it
     if log_mu.requires_grad or log_nu.requires_grad:
         raise ValueError("log_sinkhorn_implicit treats the marginals as constants: detach them or use log_sinkhorn")
     if not (torch.is_grad_enabled() and log_kernel.requires_grad):
-        return log_sinkhorn(log_kernel, log_mu, log_nu, iterations)
+        return sinkhorn_without_graph(log_kernel, log_mu, log_nu, iterations)
     return _ImplicitLogSinkhorn.apply(log_kernel, log_mu, log_nu, iterations)
 
 
