@@ -466,6 +466,7 @@ def write_readme(records: list[dict[str, Any]]) -> None:
         ("make demo", "demo.md"),
         ("Test metrics against training steps", "rr_vs_steps.md"),
         ("Training time per step", "fit_time.md"),
+        ("Generalization against the number of training rooms", "rooms_curve.md"),
     )
     for title, name in sections:
         path = RECORDS.parent / name  # the other scripts' tables, beside the records (their --out)
