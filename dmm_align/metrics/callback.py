@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -165,7 +166,7 @@ class RegistrationMetricsCallback(L.Callback):
         for name, value in outputs.diagnostics.items():
             entry = sums.setdefault(name, [0.0, 0])
             value = float(value)
-            if value == value and abs(value) != float("inf"):
+            if math.isfinite(value):
                 entry[0] += value * size
                 entry[1] += size
 
@@ -173,10 +174,10 @@ class RegistrationMetricsCallback(L.Callback):
         """``{name: mean over the epoch's pairs}`` (None where never finite), summed over ranks; resets."""
         sums = self._diagnostic_sums.pop(stage, {})
         means: dict[str, float | None] = {}
+        strategy = getattr(trainer, "strategy", None) if getattr(trainer, "world_size", 1) > 1 else None
         for name in sorted(sums):  # the same order on every rank: one reduce per name
             totals = torch.tensor(sums[name], dtype=torch.float64)
-            strategy = getattr(trainer, "strategy", None)
-            if strategy is not None and getattr(trainer, "world_size", 1) > 1:
+            if strategy is not None:
                 totals = strategy.reduce(totals.to(strategy.root_device), reduce_op="sum").cpu()
             total, count = totals.tolist()
             means[name] = total / count if count > 0 else None
