@@ -423,12 +423,24 @@ def fit_seconds(run_dir: str | Path) -> float | None:
     return round(sum(float(f["seconds"]) for f in fits), 1) if fits else None
 
 
+def _check_split(cfg: DictConfig) -> None:
+    """Raises ValueError for a ``split`` that is not test / val, or val with validation switched off."""
+    split = cfg.get("split", "test")
+    if split not in ("test", "val"):
+        raise ValueError(f"split must be 'test' or 'val', got {split!r}")
+    if split == "val" and cfg.trainer.get("limit_val_batches") in (0, 0.0):
+        # an experiment without validation (e.g. the demo) sets 0: Lightning would then validate nothing
+        raise ValueError("split=val: trainer.limit_val_batches is 0 (this experiment validates nothing); "
+                         "add trainer.limit_val_batches=1.0")
+
+
 def evaluate(cfg: DictConfig) -> dict[str, Any]:
     """Tests a preset or a checkpoint on ``cfg.split``: metrics.json (test) or metrics_val.json (val) in the run folder.
 
     ``fine_chance: true`` builds the model with its fine formulation replaced by a random point of the
     patch per pixel (:func:`load_model_from_checkpoint`): chance on the model's own coarse stage.
     """
+    _check_split(cfg)
     L.seed_everything(cfg.seed, workers=True)
     run_dir = _run_dir(cfg)
     own = _row_in_own_process(cfg, "eval", run_dir)
@@ -457,8 +469,6 @@ def evaluate(cfg: DictConfig) -> dict[str, Any]:
         with _quiet_lightning():
             trainer = _trainer(cfg, callbacks, loggers, run_dir)
             split = cfg.get("split", "test")
-            if split not in ("test", "val"):
-                raise ValueError(f"split must be 'test' or 'val', got {split!r}")
             with child_command("eval", trainer):
                 if split == "test":
                     trainer.test(model, datamodule=datamodule, verbose=False)

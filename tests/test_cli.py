@@ -65,6 +65,13 @@ def test_eval_with_a_missing_data_root_names_it(tmp_path: Path) -> None:
         run_task("eval", ["model=oracle", f"data.root={tmp_path / 'missing'}"], tmp_path / "run")
 
 
+
+def test_eval_on_val_with_validation_switched_off_says_which_key(tmp_path: Path) -> None:
+    # the demo's experiment sets trainer.limit_val_batches=0: evaluating its val split must say so up front
+    with pytest.raises(ValueError, match=r"split=val: trainer\.limit_val_batches is 0"):
+        run_task("eval", ["experiment=demo", "split=val"], tmp_path / "run")
+    assert not (tmp_path / "run").exists()
+
 SMOKE = ["model=matr_baseline", "trainer=smoke", "trainer.max_epochs=10", "data.max_pairs.val=2", "data.max_pairs.test=2",
          "test_ransac_iterations=500", "model.val_ransac_iterations=200"]
 

@@ -340,6 +340,52 @@ def test_scaling_sinkhorn_gives_way_to_the_log_space_where_a_column_underflows()
     assert torch.equal(fallback, log_sinkhorn(log_kernel, log_half, log_half, 10))
 
 
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_scaling_partial_sinkhorn_is_the_log_space_one_with_its_gradient(dtype: torch.dtype) -> None:
+    from dmm_align.models.matching.formulations import large_negative, log_partial_sinkhorn, scaling_partial_sinkhorn
+
+    row_mask, col_mask = _masks(6, 12, 9, seed=11)  # a fully real pair, a fully padded one, random padding
+    real = row_mask[:, :, None] & col_mask[:, None, :]
+    scores = (4.0 * torch.randn(6, 12, 9, dtype=dtype, generator=torch.Generator().manual_seed(11))).requires_grad_()
+    mass_logit = torch.tensor(0.3, dtype=dtype, requires_grad=True)
+    capacity = torch.minimum(row_mask.sum(1), col_mask.sum(1)).clamp_min(1).to(dtype)
+    # gradients of a loss on the pairs with real entries (a pair without rows or columns has no loss)
+    plan_weight = torch.randn(6, 12, 9, dtype=dtype, generator=torch.Generator().manual_seed(12)) * real
+    demand_weight = torch.randn(6, 12, dtype=dtype, generator=torch.Generator().manual_seed(13)) * real.any(2)
+    tolerance = 1e-5 if dtype == torch.float32 else 1e-11
+    for iterations in (1, 5, 100):
+        log_kernel = torch.where(real, scores, large_negative(dtype))
+        log_mass = torch.nn.functional.logsigmoid(mass_logit) + capacity.log()
+        outputs, gradients = [], []
+        for solve in (log_partial_sinkhorn, scaling_partial_sinkhorn):
+            result = solve(log_kernel, log_mass, iterations)
+            assert result is not None
+            plan, demand = result
+            assert plan.dtype == dtype and demand.dtype == dtype
+            loss = (plan * plan_weight).sum() + (torch.where(real.any(2), demand, 0.0) * demand_weight).sum()
+            gradients.append(torch.autograd.grad(loss, (scores, mass_logit), retain_graph=True))
+            outputs.append((plan, demand))
+        (plan, demand), (scaled_plan, scaled_demand) = outputs
+        assert torch.allclose(scaled_plan[real].exp(), plan[real].exp(), rtol=0, atol=tolerance)
+        rows = real.any(2)
+        assert torch.allclose(scaled_demand[rows], demand[rows], rtol=tolerance, atol=tolerance)
+        for reference, scaled in zip(*gradients):
+            assert torch.isfinite(scaled).all()
+            assert (reference - scaled).norm() <= 10 * tolerance * reference.norm()
+
+
+def test_partial_sinkhorn_gives_way_to_the_log_space_where_a_column_underflows() -> None:
+    from dmm_align.models.matching.formulations import log_partial_sinkhorn, partial_sinkhorn, scaling_partial_sinkhorn
+
+    # column 1 lies 2000 below column 0 in every row: its sum underflows even in float64
+    log_kernel = torch.tensor([[[0.0, -2000.0], [0.5, -2000.0]]])
+    log_mass = torch.tensor([math.log(1.5)])
+    assert scaling_partial_sinkhorn(log_kernel, log_mass, 10) is None
+    fallback = partial_sinkhorn(log_kernel, log_mass, 10)
+    reference = log_partial_sinkhorn(log_kernel, log_mass, 10)
+    assert all(torch.equal(a, b) for a, b in zip(fallback, reference))
+
 def test_implicit_gradient_passes_gradcheck_on_a_converged_plan() -> None:
     row_mask = torch.tensor([[True, True, True, True, False], [True, True, True, False, False]])
     col_mask = torch.tensor([[True, True, True, False], [True, True, False, False]])

@@ -51,6 +51,8 @@ __all__ = [
     "log_sinkhorn_implicit",
     "SINKHORN_GRADIENTS",
     "log_partial_sinkhorn",
+    "scaling_partial_sinkhorn",
+    "partial_sinkhorn",
     "unmatched_log_mass",
     "log1mexp",
     "assignment_nll",
@@ -584,6 +586,65 @@ class MutualTopK(FineFormulation):
         return fine_circle_loss(assignment.scores, positive, entry & ~positive, self.margins)
 
 
+
+def scaling_partial_sinkhorn(log_kernel: Tensor, log_mass: Tensor, iterations: int) -> tuple[Tensor, Tensor] | None:
+    """:func:`log_partial_sinkhorn`'s iterations with the kernel's products in scaling form, in float64.
+
+    The same iterates: ``K v`` and ``K^T u`` are batched matrix-vector products with the kernel's rows each
+    divided by their largest entry, instead of log-sum-exps over the whole (P, R, C) block at every step;
+    only the (P, R) and (P, C) vectors stay in log space (the total mass is a log-sum-exp over the rows). It
+    keeps the autograd graph: backpropagating through two matrix-vector products per step is several times
+    cheaper than through three log-sum-exps, and the row shift is a constant the plan does not depend on. A
+    real row or column whose sum underflows (its entries all about 700 below their rows' largest ones) returns
+    None, and the caller takes the log space. Values agree with :func:`log_partial_sinkhorn`'s to float32
+    rounding, not bit for bit.
+
+    Args and returns as :func:`log_partial_sinkhorn`, or None where the scaling form underflows.
+    """
+    if iterations < 1:
+        return None
+    wide = torch.float64
+    neg = large_negative(log_kernel.dtype) / 2
+    real_row = (log_kernel > neg).any(dim=2)  # (P, R)
+    real_col = (log_kernel > neg).any(dim=1)  # (P, C)
+    kernel_log = log_kernel.to(wide)
+    row_max = kernel_log.detach().amax(dim=2)  # (P, R), a constant shift
+    kernel = torch.exp(kernel_log - row_max[:, :, None])  # (P, R, C), every row's largest entry 1
+    kernel_t = kernel.transpose(1, 2)
+    log_mass = log_mass.to(wide)
+    log_u = kernel_log.new_zeros(kernel_log.shape[:2])  # (P, R)
+    log_v = kernel_log.new_zeros(kernel_log.shape[0], kernel_log.shape[2])  # (P, C)
+    underflow = torch.zeros((), dtype=torch.bool, device=log_kernel.device)
+
+    def log_k_v(log_v: Tensor) -> tuple[Tensor, Tensor]:
+        """log (K v) per row: row_max + log (K' v); padding rows, whose sums are never read, at 1."""
+        sums = torch.bmm(kernel, log_v.exp()[:, :, None])[:, :, 0]  # (P, R)
+        return row_max + torch.where(real_row, sums, 1.0).log(), (real_row & (sums <= 0)).any()
+
+    for _ in range(iterations):
+        log_kv, row_underflow = log_k_v(log_v)
+        log_w = log_mass - torch.logsumexp(log_u + log_kv, dim=1)  # (P,); padding rows' terms underflow
+        log_u = (-log_w[:, None] - log_kv).clamp(max=0.0)
+        # log (K^T u)_c = shift + log sum_r K'_rc exp(row_max_r + log u_r - shift), shifted per pair
+        row_log = torch.where(real_row, row_max + log_u, neg)  # (P, R)
+        shift = row_log.detach().amax(dim=1, keepdim=True)  # (P, 1)
+        col_sums = torch.bmm(kernel_t, (row_log - shift).exp()[:, :, None])[:, :, 0]  # (P, C)
+        log_v = (-log_w[:, None] - shift - torch.where(real_col, col_sums, 1.0).log()).clamp(max=0.0)
+        log_v = torch.where(real_col, log_v, 0.0)  # as in log space, where a padding column's sum is ~0
+        underflow = underflow | row_underflow | (real_col & (col_sums <= 0)).any()
+    log_kv, row_underflow = log_k_v(log_v)
+    if bool(underflow | row_underflow):
+        return None
+    log_plan = kernel_log + log_u[:, :, None] + log_v[:, None, :] + log_w[:, None, None]
+    return log_plan.to(log_kernel.dtype), (log_w[:, None] + log_kv).to(log_kernel.dtype)
+
+
+def partial_sinkhorn(log_kernel: Tensor, log_mass: Tensor, iterations: int) -> tuple[Tensor, Tensor]:
+    """The partial transport plan and row demand of :func:`log_partial_sinkhorn`: by
+    :func:`scaling_partial_sinkhorn`, or in log space where the scaling form underflows."""
+    result = scaling_partial_sinkhorn(log_kernel, log_mass, iterations)
+    return result if result is not None else log_partial_sinkhorn(log_kernel, log_mass, iterations)
+
 class _SinkhornFormulation(FineFormulation):
     """Shared arguments of the Sinkhorn formulations.
 
@@ -692,7 +753,7 @@ class PartialDS(_SinkhornFormulation):
         log_capacity = _safe_log(torch.minimum(num_rows, num_cols))  # (P,)
         log_mass = F.logsigmoid(self.mass_logit.to(scores.dtype)) + log_capacity
         log_kernel = _masked_kernel(scores, row_mask, col_mask, self.temperature)
-        log_plan, log_row_demand = log_partial_sinkhorn(log_kernel, log_mass, self.iterations)
+        log_plan, log_row_demand = partial_sinkhorn(log_kernel, log_mass, self.iterations)
         assignment = _assemble_without_dustbin(log_plan, row_mask, col_mask, scores)
         return dataclasses.replace(assignment, log_row_demand=log_row_demand)
 

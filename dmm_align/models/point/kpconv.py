@@ -91,8 +91,8 @@ def group_count(num_channels: int, max_groups: int) -> int:
 class PackedGroupNorm(nn.Module):
     """GroupNorm over packed (N, C) features, statistics per sample.
 
-    Equals ``nn.GroupNorm`` applied to each sample's (1, C, N_b) features (GeoTransformer's GroupNorm with
-    batch size 1), computed on the (N, C) layout without transposes.
+    ``nn.GroupNorm`` applied to each sample's (1, C, N_b) features (GeoTransformer's GroupNorm with batch
+    size 1), on a transposed view of the packed (N, C) features.
     """
 
     def __init__(self, num_channels: int, max_groups: int = 32, eps: float = 1e-5) -> None:
@@ -104,11 +104,9 @@ class PackedGroupNorm(nn.Module):
         self.bias = nn.Parameter(torch.zeros(num_channels))
 
     def _norm(self, x: Tensor) -> Tensor:
-        grouped = x.reshape(x.shape[0], self.num_groups, -1)  # (N, G, C / G)
-        var, mean = torch.var_mean(grouped, dim=(0, 2), unbiased=False)  # (G,)
-        scale = torch.rsqrt(var + self.eps).repeat_interleave(grouped.shape[2]) * self.weight  # (C,)
-        shift = self.bias - mean.repeat_interleave(grouped.shape[2]) * scale  # (C,)
-        return torch.addcmul(shift, x, scale)
+        # the (1, C, N) view of the packed features is the reference's layout; group_norm reads it in place
+        # and runs several times faster, forward and backward, than statistics over (N, G, C / G)
+        return F.group_norm(x.t()[None], self.num_groups, self.weight, self.bias, self.eps)[0].t()
 
     def forward(self, x: Tensor, lengths: Sequence[int]) -> Tensor:
         """Normalizes.
