@@ -711,7 +711,7 @@ class StrictDS(_SinkhornFormulation):
 @AXES["formulation"].register("partial_ds")
 class PartialDS(_SinkhornFormulation):
     """Partial doubly stochastic: row and column sums <= 1, a learned total mass, no dustbin
-    (:func:`log_partial_sinkhorn`).
+    (:func:`log_partial_sinkhorn`, computed by :func:`partial_sinkhorn`).
 
     Each pair transports the mass ``s = sigmoid(mass_logit) * min(m', n')``, a learned fraction of the
     largest matching the pair can hold, as in partial optimal transport. Without a total mass the projection
