@@ -227,6 +227,30 @@ def test_pixel_point_correspondences_are_true_matches() -> None:
     assert (geometry.points_cloud[cells] - points).norm(dim=-1).max() < 0.0375
 
 
+
+def test_the_descriptor_loss_reuses_the_coarse_ground_truths_matches() -> None:
+    model, cfg = _model("cpu", "matr_baseline")
+    model.train()
+    batch = plane_batch(cfg.scale.image_height, cfg.scale.image_width)
+    torch.manual_seed(0)
+    with torch.no_grad():
+        feats = model.encode(batch)
+        ground_truth = model.coarse(batch, feats).ground_truth
+    assert len(ground_truth.matches) == batch.batch_size
+    matches = ground_truth.matches[0]
+    assert matches.found_with(cfg.protocol.patch_3d_m, cfg.protocol.patch_2d_px)
+    cells, points = pixel_point_correspondences(
+        ground_truth.pixels[0], feats.pcd.points_f, matches.projected, matches.distance_3d, matches.distance_2d,
+    )
+    assert torch.equal(cells, matches.cells) and torch.equal(points, matches.points)
+    # without the shared matches the fine stage finds the same ones itself: the same loss
+    fine = model.fine
+    torch.manual_seed(1)
+    reused = fine._descriptor_loss(batch, feats, ground_truth)
+    torch.manual_seed(1)
+    found = fine._descriptor_loss(batch, feats, dataclasses.replace(ground_truth, matches=()))
+    assert torch.equal(reused, found) and reused > 0
+
 def test_correspondence_circle_loss_prefers_matching_descriptors() -> None:
     generator = torch.Generator().manual_seed(0)
     points = torch.rand(64, 3, generator=generator) * 2

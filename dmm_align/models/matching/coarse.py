@@ -18,10 +18,12 @@ from dmm_align.models.matching.patches import (
     ImagePatches,
     PatchOverlaps,
     PointPatches,
+    PointPixelMatches,
     fine_pixel_geometry,
     image_patches,
     patch_overlaps,
     point_patches,
+    point_pixel_matches,
 )
 from dmm_align.registry import AXES
 from dmm_align.types import PairBatch, PatchPairs
@@ -111,10 +113,13 @@ class PatchGroundTruth:
     Attributes:
         pixels: per sample, its fine pixels lifted into the cloud frame.
         overlaps: per sample, its GT patch pairs and their overlap ratios (:func:`patch_overlaps`).
+        matches: per sample, the GT point-pixel correspondences the overlaps were counted from (the fine
+            descriptor loss reads them too); empty when not kept.
     """
 
     pixels: tuple[FinePixelGeometry, ...]
     overlaps: tuple[PatchOverlaps, ...]
+    matches: tuple[PointPixelMatches, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -268,17 +273,19 @@ class CoarseMatching(CoarseStage):
         offsets_c = torch.cat([pcd_feats.lengths_c.new_zeros(1), pcd_feats.lengths_c.cumsum(0)])
         offsets_f = torch.cat([pcd_feats.lengths_f.new_zeros(1), pcd_feats.lengths_f.cumsum(0)])
         pixels = tuple(fine_pixel_geometry(batch, b, img_patches, self.max_depth) for b in range(batch.batch_size))
-        overlaps = []
+        overlaps, matches = [], []
         for b in range(batch.batch_size):
             c0, c1 = int(offsets_c[b]), int(offsets_c[b + 1])
             f0, f1 = int(offsets_f[b]), int(offsets_f[b + 1])
             node_of_point = node_patches.node_of_point[f0:f1]
             local_node = torch.where(node_of_point >= 0, node_of_point - c0, -1)
+            points_f = pcd_feats.points_f[f0:f1]
+            matches.append(point_pixel_matches(batch, b, pixels[b], points_f, self.distance_3d, self.distance_2d))
             overlaps.append(patch_overlaps(
-                batch, b, img_patches, pixels[b], pcd_feats.points_f[f0:f1], local_node, c1 - c0,
-                self.distance_3d, self.distance_2d,
+                batch, b, img_patches, pixels[b], points_f, local_node, c1 - c0,
+                self.distance_3d, self.distance_2d, matches[-1],
             ))
-        return PatchGroundTruth(pixels, tuple(overlaps))
+        return PatchGroundTruth(pixels, tuple(overlaps), tuple(matches))
 
     def attend(self, img_tokens: Tensor, img_coords: Tensor, pcd_tokens: Tensor, pcd_coords: Tensor) -> CoarseOutput:
         """Matches one sample's tokens.

@@ -22,10 +22,11 @@ from dmm_align.models.matching.formulations import FineAssignment, FineFormulati
 from dmm_align.models.matching.losses import correspondence_circle_loss
 from dmm_align.models.matching.patches import (
     FinePixelGeometry,
+    PointPixelMatches,
     ground_truth_from_mask,
     local_correspondence_mask,
     network_to_original,
-    pixel_point_correspondences,
+    point_pixel_matches,
 )
 from dmm_align.models.point.ops import gather_padded
 from dmm_align.registry import AXES
@@ -230,7 +231,7 @@ class LocalMatching(FineStage):
             f0, f1 = int(offsets_f[b]), int(offsets_f[b + 1])
             terms.append(self._sample_descriptor_loss(
                 batch, b, feats.img.feats_f[b], feats.pcd.feats_f[f0:f1], feats.pcd.points_f[f0:f1],
-                ground_truth.pixels[b],
+                ground_truth.pixels[b], ground_truth.matches[b] if ground_truth.matches else None,
             ))
         return torch.stack(terms).mean()
 
@@ -242,10 +243,13 @@ class LocalMatching(FineStage):
         pcd_feats_f: Tensor,
         points_f: Tensor,
         geometry: FinePixelGeometry,
+        matches: PointPixelMatches | None = None,
     ) -> Tensor:
-        """One sample's term: img_feats_f (C, H_f, W_f), pcd_feats_f (N, C), points_f (N, 3)."""
-        projected, _ = project(apply_transform(points_f, batch.cloud_to_image[index]), batch.intrinsics[index])
-        cells, point_ids = pixel_point_correspondences(geometry, points_f, projected, self.distance_3d, self.distance_2d)
+        """One sample's term: img_feats_f (C, H_f, W_f), pcd_feats_f (N, C), points_f (N, 3); ``matches`` the
+        coarse ground truth's, reused when found with this stage's thresholds."""
+        if matches is None or not matches.found_with(self.distance_3d, self.distance_2d):
+            matches = point_pixel_matches(batch, index, geometry, points_f, self.distance_3d, self.distance_2d)
+        cells, point_ids, projected = matches.cells, matches.points, matches.projected
         if len(cells) > self.descriptor_correspondences:
             keep = torch.randperm(len(cells), device=cells.device)[: self.descriptor_correspondences]
             cells, point_ids = cells[keep], point_ids[keep]

@@ -35,6 +35,8 @@ __all__ = [
     "local_correspondence_mask",
     "ground_truth_from_mask",
     "pixel_point_correspondences",
+    "PointPixelMatches",
+    "point_pixel_matches",
 ]
 
 
@@ -188,6 +190,46 @@ def _projected(points: Tensor, batch: PairBatch, index: int) -> Tensor:
     return pixels
 
 
+
+@dataclass(frozen=True)
+class PointPixelMatches:
+    """One sample's GT correspondences over the whole image (:func:`pixel_point_correspondences`).
+
+    The coarse ground truth (:func:`patch_overlaps`) and the fine descriptor loss read the same matches;
+    computed once per sample, they are handed from the one to the other.
+
+    Attributes:
+        cells: (K,) flat fine-map cell of each correspondence.
+        points: (K,) its point index within the sample.
+        projected: (N, 2) the sample's fine points projected with the GT pose (original pixels).
+        distance_3d, distance_2d: the thresholds they were found with (metres, original pixels).
+    """
+
+    cells: Tensor
+    points: Tensor
+    projected: Tensor
+    distance_3d: float
+    distance_2d: float
+
+    def found_with(self, distance_3d: float, distance_2d: float) -> bool:
+        """Whether these are the matches of the thresholds ``distance_3d`` and ``distance_2d``."""
+        return (self.distance_3d, self.distance_2d) == (float(distance_3d), float(distance_2d))
+
+
+@torch.no_grad()
+def point_pixel_matches(
+    batch: PairBatch,
+    index: int,
+    geometry: FinePixelGeometry,
+    points_f: Tensor,
+    distance_3d: float = 0.0375,
+    distance_2d: float = 8.0,
+) -> PointPixelMatches:
+    """The :class:`PointPixelMatches` of sample ``index``: points_f (N, 3) its fine points."""
+    projected = _projected(points_f, batch, index)
+    cells, points = pixel_point_correspondences(geometry, points_f, projected, distance_3d, distance_2d)
+    return PointPixelMatches(cells, points, projected, float(distance_3d), float(distance_2d))
+
 @torch.no_grad()
 def patch_overlaps(
     batch: PairBatch,
@@ -199,6 +241,7 @@ def patch_overlaps(
     num_nodes: int,
     distance_3d: float = 0.0375,
     distance_2d: float = 8.0,
+    matches: PointPixelMatches | None = None,
 ) -> PatchOverlaps:
     """GT patch pairs of one sample, with their overlap ratios.
 
@@ -211,6 +254,7 @@ def patch_overlaps(
         node_of_point: (N,) node of each fine point within the sample (-1 for none).
         num_nodes: nodes of the sample.
         distance_3d, distance_2d: correspondence thresholds (metres, original pixels).
+        matches: the sample's :func:`point_pixel_matches` at these thresholds, found here when None.
     """
     device = points_f.device
     num_patches = patches.num_patches
@@ -222,9 +266,11 @@ def patch_overlaps(
     count_pt = torch.zeros(num_nodes * num_patches, device=device)
     count_px = torch.zeros(num_nodes * num_patches, device=device)
     if len(valid_cells) and len(points_f):
-        projected = _projected(points_f, batch, index)
+        if matches is None or not matches.found_with(distance_3d, distance_2d):
+            matches = point_pixel_matches(batch, index, geometry, points_f, distance_3d, distance_2d)
+        projected = matches.projected
         # points -> nearest lifted pixel
-        cells, point_ids = pixel_point_correspondences(geometry, points_f, projected, distance_3d, distance_2d)
+        cells, point_ids = matches.cells, matches.points
         assigned = node_of_point[point_ids] >= 0
         keys = node_of_point[point_ids[assigned]] * num_patches + patch_of_cell[cells[assigned]]
         count_pt.index_add_(0, keys, torch.ones_like(keys, dtype=count_pt.dtype))
