@@ -73,3 +73,23 @@ def test_scales_differ_only_in_sizes() -> None:
             assert type(cpu[key]) is type(paper[key]), key
             if isinstance(cpu[key], list):
                 assert len(cpu[key]) == len(paper[key]), f"{key}: different number of stages"
+
+
+def test_cpu_dense_is_cpu_at_the_paper_level0_voxel_with_fragments_whole() -> None:
+    cpu, dense = (OmegaConf.to_container(compose("train", [f"scale={s}"]).scale) for s in ("cpu", "cpu_dense"))
+    changed = {key for key in cpu if cpu[key] != dense[key]}
+    assert changed == {"name", "point_cap", "voxel_size"}
+    assert dense["voxel_size"] == 0.025 and dense["point_cap"] >= 30000
+
+
+def test_dense_redkitchen_budgets_are_the_hour_budgets_at_cpu_dense_without_validation() -> None:
+    def resolved(overrides: list[str]) -> dict:
+        return OmegaConf.to_container(compose("train", ["data=redkitchen", *overrides]))
+
+    without_validation = ["trainer.limit_val_batches=0", "trainer.val_check_interval=1000000",
+                          "trainer.check_val_every_n_epoch=null"]
+    for dense, plain in (("bench_redkitchen_dense_hour", "bench_redkitchen_hour"),
+                         ("bench_redkitchen_dense_long", "bench_redkitchen_long")):
+        expected = resolved([f"experiment={plain}", "scale=cpu_dense", *without_validation])
+        assert resolved([f"experiment={dense}"]) == expected, dense
+    assert compose("train", ["experiment=bench_redkitchen_dense_long"]).trainer.max_steps == 6000
