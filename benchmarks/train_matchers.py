@@ -465,6 +465,7 @@ def write_readme(records: list[dict[str, Any]]) -> None:
         ("Extraction rule", "extraction_rule.md"),
         ("make demo", "demo.md"),
         ("Test metrics against training steps", "rr_vs_steps.md"),
+        ("What limits RR", "rr_limits.md"),
         ("Training time per step", "fit_time.md"),
         ("Generalization against the number of training rooms", "rooms_curve.md"),
     )
