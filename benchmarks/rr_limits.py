@@ -1,9 +1,10 @@
 """What limits RR on trained checkpoints: for each pair RANSAC fails on, whether the correspondences carry the
 pose and RANSAC missed it, or they do not carry it.
 
-    python benchmarks/rr_limits.py CKPT [CKPT ...] [--max-pairs N] [--ransac-iterations 50000]
+    python benchmarks/rr_limits.py CKPT [CKPT ...] [--max-pairs N] [--ransac-iterations 50000] [--set KEY=VALUE ...]
 
-Per checkpoint, on its own test split (the config stored in the checkpoint), every pair runs the inference
+Per checkpoint, on its own test split (the config stored in the checkpoint, then ``--set``'s overrides, e.g.
+``data.max_pairs.test=null``: every test pair of a budget that tests on fewer), every pair runs the inference
 stages (encode, coarse, fine, the loop); on the final round's correspondences, with the protocol's
 PnP-RANSAC (P3P, the protocol's pixel threshold ``tau``, 8 px in the reference protocol):
 
@@ -37,7 +38,7 @@ import sys
 import time
 from collections import Counter
 from pathlib import Path
-from typing import Any
+from typing import Any, Sequence
 
 import torch
 from hydra.utils import instantiate
@@ -151,10 +152,11 @@ def failure_reason(row: dict[str, Any], rmse_m: float) -> str:
     return "biased" if near else "outliers"
 
 
-def diagnose(ckpt: Path, max_pairs: int | None, ransac_iterations: int, commit: str) -> dict[str, Any]:
+def diagnose(ckpt: Path, max_pairs: int | None, ransac_iterations: int, commit: str,
+             overrides: Sequence[str] = ()) -> dict[str, Any]:
     """Every test pair's row of :func:`pair_limits` for one checkpoint, and their summary."""
     model = load_model_from_checkpoint(ckpt).eval()
-    cfg = OmegaConf.create(model.run_config)
+    cfg = OmegaConf.merge(OmegaConf.create(model.run_config), OmegaConf.from_dotlist(list(overrides)))
     if max_pairs is not None:
         cfg.data.max_pairs.test = max_pairs
     datamodule = instantiate(cfg.data, _convert_="partial")
@@ -178,8 +180,10 @@ def diagnose(ckpt: Path, max_pairs: int | None, ransac_iterations: int, commit: 
                                   batch.points_of(b), model.pose_solver, thresholds, pixel_threshold,
                                   ransac_iterations, max_depth)
                 pairs.append({"pair_id": batch.pair_id[b], **row})
-    return summarize(ckpt, model.preset_name, (model.run_config or {}).get("seed"), pairs,
-                     time.perf_counter() - started, ransac_iterations, commit)
+    record = summarize(ckpt, model.preset_name, (model.run_config or {}).get("seed"), pairs,
+                       time.perf_counter() - started, ransac_iterations, commit)
+    record["command"] += "".join(f" --set {override}" for override in overrides)
+    return record
 
 
 def _median(values: list[float | None]) -> float | None:
@@ -263,16 +267,21 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("checkpoints", nargs="+", type=Path)
     parser.add_argument("--max-pairs", type=int, default=None, help="test pairs per checkpoint (default: all)")
     parser.add_argument("--ransac-iterations", type=int, default=50000, help="RANSAC iterations of every pose")
+    parser.add_argument("--set", dest="overrides", nargs="*", default=[], metavar="KEY=VALUE",
+                        help="overrides of the stored config, e.g. data.max_pairs.test=null")
     parser.add_argument("--out", type=Path, default=RESULTS, help=f"folder of {NAME}.{{json,md}}")
     add_allow_dirty(parser)
     args = parser.parse_args(argv)
     for ckpt in args.checkpoints:  # every one before the first is diagnosed: a typo must not cost a run
         if not ckpt.is_file():
             parser.error(f"{ckpt}: no such checkpoint")
+    for override in args.overrides:
+        if "=" not in override:
+            parser.error(f"--set {override!r}: expected KEY=VALUE")
     commit = require_committed_code(args.allow_dirty, [args.out])
     records: list[dict[str, Any]] = []
     for ckpt in args.checkpoints:
-        record = diagnose(ckpt, args.max_pairs, args.ransac_iterations, commit)
+        record = diagnose(ckpt, args.max_pairs, args.ransac_iterations, commit, args.overrides)
         records = append_record(args.out / f"{NAME}.json", record,
                                 replaces=lambda r, path=str(ckpt): r.get("checkpoint") == path)
         print(f"{ckpt}: {record['num_pairs']} pairs in {record['seconds']:.0f} s, RR "

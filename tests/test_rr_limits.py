@@ -97,3 +97,11 @@ def test_a_missing_checkpoint_is_named_before_anything_runs(tmp_path: Path, caps
         rr_limits.main([str(tmp_path / "nope.ckpt"), "--out", str(tmp_path)])
     assert "nope.ckpt: no such checkpoint" in capsys.readouterr().err
     assert not list(tmp_path.iterdir())
+
+
+def test_an_override_without_a_value_is_refused(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    ckpt = tmp_path / "last.ckpt"
+    ckpt.write_bytes(b"not read")
+    with pytest.raises(SystemExit):
+        rr_limits.main([str(ckpt), "--set", "data.max_pairs.test", "--out", str(tmp_path)])
+    assert "expected KEY=VALUE" in capsys.readouterr().err
