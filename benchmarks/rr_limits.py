@@ -73,6 +73,21 @@ def pixel_residuals(transform: torch.Tensor, corr: Correspondences, intrinsics: 
     return residual[0].norm(dim=-1)
 
 
+def pose_error(estimate: torch.Tensor, cloud_to_image: torch.Tensor) -> dict[str, Any]:
+    """Where the estimated camera sits relative to the GT one: the rotation angle between them (degrees) and
+    the shift of the camera centre (metres) in the GT camera's axes (x right, y down, z forward); a bias that
+    many pairs share shows in the medians of the shift."""
+    estimate, cloud_to_image = estimate.double(), cloud_to_image.double()
+
+    def centre(transform: torch.Tensor) -> torch.Tensor:
+        return -transform[:3, :3].T @ transform[:3, 3]
+
+    relative = estimate[:3, :3] @ cloud_to_image[:3, :3].T
+    cosine = ((torch.diagonal(relative).sum() - 1.0) / 2.0).clamp(-1.0, 1.0)
+    shift = cloud_to_image[:3, :3] @ (centre(estimate) - centre(cloud_to_image))
+    return {"rotation_deg": float(torch.rad2deg(torch.arccos(cosine))), "camera_shift_m": shift.tolist()}
+
+
 def image_spread(pixels: torch.Tensor) -> float | None:
     """RMS distance in pixels of ``pixels`` (K, 2) to their centroid; None for fewer than 2."""
     if pixels.shape[0] < 2:
@@ -134,6 +149,7 @@ def pair_limits(
     for name, keep in (("gt_consensus", gt_consensus), ("inliers", inliers)):
         row[f"registered_{name}"] = int(keep.sum()) >= 4 and registers(solve(_subset(corr, keep))[1])
     found = 0 if estimate is None else int((pixel_residuals(estimate, corr, intrinsics) < pixel_threshold).sum())
+    row["protocol_error"] = None if estimate is None else pose_error(estimate, cloud_to_image)
     row["found_consensus"] = found
     row["reason"] = None if row["registered_protocol"] else failure_reason(row, thresholds.rmse_m)
     return row
@@ -200,7 +216,10 @@ def summarize(ckpt: Path, preset: str, seed: Any, pairs: list[dict[str, Any]], s
 
     def medians(rows: list[dict[str, Any]]) -> dict[str, Any]:
         keys = ("correspondences", "inliers", "gt_consensus", "found_consensus", "gt_consensus_spread_px")
-        return {"pairs": len(rows), **{key: _median([r[key] for r in rows]) for key in keys}}
+        shifts = [r["protocol_error"]["camera_shift_m"] for r in rows if r.get("protocol_error")]
+        shift = [_median([100 * s[axis] for s in shifts]) for axis in range(3)]
+        return {"pairs": len(rows), **{key: _median([r[key] for r in rows]) for key in keys},
+                "camera_shift_cm": shift if shifts else None}
 
     return {
         "checkpoint": str(ckpt),
@@ -228,6 +247,10 @@ def _num(value: float | None) -> str:
     return "-" if value is None else f"{value:.0f}"
 
 
+def _shift(shift: list[float | None] | None) -> str:
+    return "-" if shift is None else " / ".join("-" if v is None else f"{v:+.1f}" for v in shift)
+
+
 def write_markdown(records: list[dict[str, Any]], path: Path) -> None:
     """The records' tables: RR of each correspondence set and the failed pairs' reasons; the medians."""
     headers = ["checkpoint", "preset", "seed", "pairs"] + [f"RR {name} (%)" for name in POSES] + \
@@ -236,9 +259,10 @@ def write_markdown(records: list[dict[str, Any]], path: Path) -> None:
              *(_pct(r["RR"][name]) for name in POSES), *(r["reasons"][reason] for reason in REASONS)]
             for r in records]
     side_headers = ["checkpoint", "side", "pairs", "correspondences", "inliers (5 cm)", "GT consensus",
-                    "found consensus", "GT consensus spread px"]
+                    "found consensus", "GT consensus spread px", "camera shift cm (x / y / z)"]
     sides = [[f"`{r['checkpoint']}`", side, r[side]["pairs"], *(_num(r[side][key]) for key in (
-              "correspondences", "inliers", "gt_consensus", "found_consensus", "gt_consensus_spread_px"))]
+              "correspondences", "inliers", "gt_consensus", "found_consensus", "gt_consensus_spread_px")),
+              _shift(r[side].get("camera_shift_cm"))]
              for r in records for side in ("registered", "failed")]
     commits = ", ".join(sorted({r["git_commit"] for r in records}))
     machines = "; ".join(sorted({r["machine"] for r in records}))
@@ -248,7 +272,8 @@ def write_markdown(records: list[dict[str, Any]], path: Path) -> None:
         f"Written by `benchmarks/rr_limits.py` from `{NAME}.json`; do not edit. Its docstring defines each "
         "correspondence set and each reason a pair fails for. RR in %; GT consensus: the correspondences within "
         "the RANSAC threshold of their projection under the GT pose; found consensus: those within it under the "
-        f"pose RANSAC returned. Commits {commits}; {machines}.",
+        "pose RANSAC returned; camera shift: the median over the pairs of where RANSAC's camera centre sits from "
+        f"the GT one, in the GT camera's axes (x right, y down, z forward). Commits {commits}; {machines}.",
         "",
         "`python benchmarks/rr_limits.py CKPT ...`",
         "",

@@ -52,6 +52,7 @@ def test_a_pair_with_a_clear_consensus_registers_from_every_set() -> None:
     row = _limits(exact=60, wrong=40)
     assert row["registered_protocol"] and row["registered_gt_consensus"] and row["registered_inliers"]
     assert row["reason"] is None and row["rmse_protocol"] < 0.01
+    assert row["protocol_error"]["rotation_deg"] < 0.5 and max(map(abs, row["protocol_error"]["camera_shift_m"])) < 0.01
     assert row["correspondences"] == 100 and 60 <= row["gt_consensus"] < 100 and row["inliers"] >= 60
     assert row["found_consensus"] >= 60
     assert row["gt_consensus_spread_px"] > 50  # spread over a 320 x 240 image
@@ -80,7 +81,8 @@ def test_the_summary_counts_reasons_and_rr_per_set(tmp_path: Path) -> None:
     def row(protocol: bool, gt: bool, reason: str | None) -> dict:
         return {"pair_id": "p", "correspondences": 100, "inliers": 30, "gt_consensus": 25, "found_consensus": 20,
                 "gt_consensus_spread_px": 40.0, "registered_protocol": protocol, "registered_gt_consensus": gt,
-                "registered_inliers": gt, "reason": reason}
+                "registered_inliers": gt, "reason": reason, "rmse_protocol": 0.05 if protocol else 0.15,
+                "protocol_error": {"rotation_deg": 1.0, "camera_shift_m": [0.01, -0.02, 0.03]}}
 
     pairs = [row(True, True, None), row(False, True, "search"), row(False, True, "search"), row(False, False, "imprecise")]
     record = rr_limits.summarize(Path("run/checkpoints/last.ckpt"), "matr_baseline", 0, pairs, 1.0, 2000, "abc1234")
@@ -90,6 +92,7 @@ def test_the_summary_counts_reasons_and_rr_per_set(tmp_path: Path) -> None:
     rr_limits.write_markdown([record], tmp_path / "rr_limits.md")
     text = (tmp_path / "rr_limits.md").read_text()
     assert "| `run/checkpoints/last.ckpt` | matr_baseline | 0 | 4 | 25.0 | 75.0 | 75.0 | 0 | 1 | 2 | 0 | 0 |" in text
+    assert "| `run/checkpoints/last.ckpt` | failed | 3 | 100 | 30 | 25 | 20 | 40 | +1.0 / -2.0 / +3.0 |" in text
 
 
 def test_a_missing_checkpoint_is_named_before_anything_runs(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
@@ -105,3 +108,11 @@ def test_an_override_without_a_value_is_refused(tmp_path: Path, capsys: pytest.C
     with pytest.raises(SystemExit):
         rr_limits.main([str(ckpt), "--set", "data.max_pairs.test", "--out", str(tmp_path)])
     assert "expected KEY=VALUE" in capsys.readouterr().err
+
+
+def test_the_pose_error_is_in_the_gt_camera_axes() -> None:
+    _, _, cloud_to_image, _ = _scene(10, 0)
+    forward = make_transform(torch.eye(3, dtype=torch.float64), torch.tensor([0.0, 0.0, -0.05], dtype=torch.float64))
+    error = rr_limits.pose_error(forward @ cloud_to_image, cloud_to_image)  # the camera 5 cm further forward
+    assert error["rotation_deg"] == pytest.approx(0.0, abs=1e-6)
+    assert error["camera_shift_m"] == pytest.approx([0.0, 0.0, 0.05], abs=1e-9)
