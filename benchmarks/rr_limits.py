@@ -88,6 +88,20 @@ def pose_error(estimate: torch.Tensor, cloud_to_image: torch.Tensor) -> dict[str
     return {"rotation_deg": float(torch.rad2deg(torch.arccos(cosine))), "camera_shift_m": shift.tolist()}
 
 
+def radial_scale(corr: Correspondences, cloud_to_image: torch.Tensor, intrinsics: torch.Tensor) -> float | None:
+    """The least-squares scale ``s`` of the matched pixels about the principal point against the points' GT
+    projections, ``q - c ~ s (pi(T p) - c)``, over ``corr`` (None for fewer than 2). ``s < 1``: the matches sit
+    closer to the image centre than the GT pose projects their points, as from a colour camera whose focal
+    length is shorter than the intrinsics say; PnP with those intrinsics explains it by moving the camera back."""
+    if len(corr) < 2:
+        return None
+    camera = corr.points.double() @ cloud_to_image[:3, :3].double().T + cloud_to_image[:3, 3].double()
+    projected = camera[:, :2] / camera[:, 2:].clamp_min(1e-6) * torch.diagonal(intrinsics.double())[:2]
+    centre = intrinsics[:2, 2].double()
+    matched = corr.pixels.double() - centre
+    return float((matched * projected).sum() / projected.square().sum().clamp_min(1e-12))
+
+
 def image_spread(pixels: torch.Tensor) -> float | None:
     """RMS distance in pixels of ``pixels`` (K, 2) to their centroid; None for fewer than 2."""
     if pixels.shape[0] < 2:
@@ -137,6 +151,7 @@ def pair_limits(
         "inliers": int(inliers.sum()),
         "gt_consensus": int(gt_consensus.sum()),
         "gt_consensus_spread_px": image_spread(corr.pixels[gt_consensus]),
+        "inlier_radial_scale": radial_scale(_subset(corr, inliers), cloud_to_image, intrinsics),
     }
     def solve(subset: Correspondences) -> tuple[torch.Tensor | None, float | None]:
         return _solve(solver, subset, intrinsics, points, cloud_to_image, iterations)
@@ -215,7 +230,8 @@ def summarize(ckpt: Path, preset: str, seed: Any, pairs: list[dict[str, Any]], s
     registered = [p for p in pairs if p["registered_protocol"]]
 
     def medians(rows: list[dict[str, Any]]) -> dict[str, Any]:
-        keys = ("correspondences", "inliers", "gt_consensus", "found_consensus", "gt_consensus_spread_px")
+        keys = ("correspondences", "inliers", "gt_consensus", "found_consensus", "gt_consensus_spread_px",
+                "inlier_radial_scale")
         shifts = [r["protocol_error"]["camera_shift_m"] for r in rows if r.get("protocol_error")]
         shift = [_median([100 * s[axis] for s in shifts]) for axis in range(3)]
         return {"pairs": len(rows), **{key: _median([r[key] for r in rows]) for key in keys},
@@ -247,6 +263,10 @@ def _num(value: float | None) -> str:
     return "-" if value is None else f"{value:.0f}"
 
 
+def _scale(value: float | None) -> str:
+    return "-" if value is None else f"{value:.3f}"
+
+
 def _shift(shift: list[float | None] | None) -> str:
     return "-" if shift is None else " / ".join("-" if v is None else f"{v:+.1f}" for v in shift)
 
@@ -259,10 +279,10 @@ def write_markdown(records: list[dict[str, Any]], path: Path) -> None:
              *(_pct(r["RR"][name]) for name in POSES), *(r["reasons"][reason] for reason in REASONS)]
             for r in records]
     side_headers = ["checkpoint", "side", "pairs", "correspondences", "inliers (5 cm)", "GT consensus",
-                    "found consensus", "GT consensus spread px", "camera shift cm (x / y / z)"]
+                    "found consensus", "GT consensus spread px", "inliers' radial scale", "camera shift cm (x / y / z)"]
     sides = [[f"`{r['checkpoint']}`", side, r[side]["pairs"], *(_num(r[side][key]) for key in (
               "correspondences", "inliers", "gt_consensus", "found_consensus", "gt_consensus_spread_px")),
-              _shift(r[side].get("camera_shift_cm"))]
+              _scale(r[side].get("inlier_radial_scale")), _shift(r[side].get("camera_shift_cm"))]
              for r in records for side in ("registered", "failed")]
     commits = ", ".join(sorted({r["git_commit"] for r in records}))
     machines = "; ".join(sorted({r["machine"] for r in records}))
@@ -273,7 +293,9 @@ def write_markdown(records: list[dict[str, Any]], path: Path) -> None:
         "correspondence set and each reason a pair fails for. RR in %; GT consensus: the correspondences within "
         "the RANSAC threshold of their projection under the GT pose; found consensus: those within it under the "
         "pose RANSAC returned; camera shift: the median over the pairs of where RANSAC's camera centre sits from "
-        f"the GT one, in the GT camera's axes (x right, y down, z forward). Commits {commits}; {machines}.",
+        "the GT one, in the GT camera's axes (x right, y down, z forward); radial scale: of the inliers' pixels "
+        "about the principal point against their points' GT projections (`radial_scale`; below 1: nearer the "
+        f"centre). Commits {commits}; {machines}.",
         "",
         "`python benchmarks/rr_limits.py CKPT ...`",
         "",

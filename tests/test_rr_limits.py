@@ -80,7 +80,8 @@ def test_the_first_reason_that_holds(gt: int, gt_registers: bool, found: int, rm
 def test_the_summary_counts_reasons_and_rr_per_set(tmp_path: Path) -> None:
     def row(protocol: bool, gt: bool, reason: str | None) -> dict:
         return {"pair_id": "p", "correspondences": 100, "inliers": 30, "gt_consensus": 25, "found_consensus": 20,
-                "gt_consensus_spread_px": 40.0, "registered_protocol": protocol, "registered_gt_consensus": gt,
+                "gt_consensus_spread_px": 40.0, "inlier_radial_scale": 0.95, "registered_protocol": protocol,
+                "registered_gt_consensus": gt,
                 "registered_inliers": gt, "reason": reason, "rmse_protocol": 0.05 if protocol else 0.15,
                 "protocol_error": {"rotation_deg": 1.0, "camera_shift_m": [0.01, -0.02, 0.03]}}
 
@@ -92,7 +93,7 @@ def test_the_summary_counts_reasons_and_rr_per_set(tmp_path: Path) -> None:
     rr_limits.write_markdown([record], tmp_path / "rr_limits.md")
     text = (tmp_path / "rr_limits.md").read_text()
     assert "| `run/checkpoints/last.ckpt` | matr_baseline | 0 | 4 | 25.0 | 75.0 | 75.0 | 0 | 1 | 2 | 0 | 0 |" in text
-    assert "| `run/checkpoints/last.ckpt` | failed | 3 | 100 | 30 | 25 | 20 | 40 | +1.0 / -2.0 / +3.0 |" in text
+    assert "| `run/checkpoints/last.ckpt` | failed | 3 | 100 | 30 | 25 | 20 | 40 | 0.950 | +1.0 / -2.0 / +3.0 |" in text
 
 
 def test_a_missing_checkpoint_is_named_before_anything_runs(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
@@ -116,3 +117,11 @@ def test_the_pose_error_is_in_the_gt_camera_axes() -> None:
     error = rr_limits.pose_error(forward @ cloud_to_image, cloud_to_image)  # the camera 5 cm further forward
     assert error["rotation_deg"] == pytest.approx(0.0, abs=1e-6)
     assert error["camera_shift_m"] == pytest.approx([0.0, 0.0, 0.05], abs=1e-9)
+
+
+def test_the_radial_scale_reads_a_shorter_colour_focal_length() -> None:
+    corr, _, cloud_to_image, _ = _scene(40, 0)
+    centre = K[:2, 2].float()
+    assert rr_limits.radial_scale(corr, cloud_to_image, K.float()) == pytest.approx(1.0, abs=1e-4)
+    shrunk = Correspondences(centre + 0.9 * (corr.pixels - centre), corr.points, corr.weights, corr.batch_index)
+    assert rr_limits.radial_scale(shrunk, cloud_to_image, K.float()) == pytest.approx(0.9, abs=1e-4)
