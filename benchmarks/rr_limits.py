@@ -50,6 +50,7 @@ from _common import (  # noqa: E402
     RESULTS, add_allow_dirty, append_record, machine_info, markdown_table, require_committed_code,
 )
 
+from dmm_align.geometry.camera import sample_depth  # noqa: E402
 from dmm_align.geometry.dpnp import reprojection_residuals  # noqa: E402
 from dmm_align.metrics.registration import (  # noqa: E402
     Thresholds, correspondence_residuals, get_thresholds, registration_rmse,
@@ -100,6 +101,21 @@ def radial_scale(corr: Correspondences, cloud_to_image: torch.Tensor, intrinsics
     centre = intrinsics[:2, 2].double()
     matched = corr.pixels.double() - centre
     return float((matched * projected).sum() / projected.square().sum().clamp_min(1e-12))
+
+
+def depth_offsets(corr: Correspondences, cloud_to_image: torch.Tensor, depth: torch.Tensor,
+                  max_depth: float = 6.0) -> torch.Tensor:
+    """(K,) each matched point's depth in the GT camera minus the query depth at its pixel (metres; negative:
+    the point lies in front of the surface the pixel sees); NaN where the depth is invalid."""
+    z = (corr.points.double() @ cloud_to_image[2, :3].double() + cloud_to_image[2, 3].double())
+    seen = sample_depth(depth.detach(), corr.pixels.detach().double()).double()
+    valid = torch.isfinite(seen) & (seen > 0) & (seen <= max_depth)
+    return torch.where(valid, z - seen, torch.full_like(z, float("nan")))
+
+
+def _nan_median(values: torch.Tensor) -> float | None:
+    finite = values[torch.isfinite(values)]
+    return float(finite.median()) if finite.numel() else None
 
 
 def image_spread(pixels: torch.Tensor) -> float | None:
@@ -165,6 +181,12 @@ def pair_limits(
         row[f"registered_{name}"] = int(keep.sum()) >= 4 and registers(solve(_subset(corr, keep))[1])
     found = 0 if estimate is None else int((pixel_residuals(estimate, corr, intrinsics) < pixel_threshold).sum())
     row["protocol_error"] = None if estimate is None else pose_error(estimate, cloud_to_image)
+    # the matches the found pose gathers that the GT pose rejects: where their points lie along the view ray
+    offsets = depth_offsets(corr, cloud_to_image, depth, max_depth)
+    pulled = torch.zeros_like(gt_consensus) if estimate is None else (
+        (pixel_residuals(estimate, corr, intrinsics) < pixel_threshold) & ~gt_consensus)
+    row["depth_offset_gt_consensus_m"] = _nan_median(offsets[gt_consensus])
+    row["depth_offset_pulled_m"] = _nan_median(offsets[pulled])
     row["found_consensus"] = found
     row["reason"] = None if row["registered_protocol"] else failure_reason(row, thresholds.rmse_m)
     return row
@@ -231,7 +253,7 @@ def summarize(ckpt: Path, preset: str, seed: Any, pairs: list[dict[str, Any]], s
 
     def medians(rows: list[dict[str, Any]]) -> dict[str, Any]:
         keys = ("correspondences", "inliers", "gt_consensus", "found_consensus", "gt_consensus_spread_px",
-                "inlier_radial_scale")
+                "inlier_radial_scale", "depth_offset_gt_consensus_m", "depth_offset_pulled_m")
         shifts = [r["protocol_error"]["camera_shift_m"] for r in rows if r.get("protocol_error")]
         shift = [_median([100 * s[axis] for s in shifts]) for axis in range(3)]
         return {"pairs": len(rows), **{key: _median([r[key] for r in rows]) for key in keys},
@@ -267,6 +289,10 @@ def _scale(value: float | None) -> str:
     return "-" if value is None else f"{value:.3f}"
 
 
+def _offsets(gt: float | None, pulled: float | None) -> str:
+    return " / ".join("-" if v is None else f"{100 * v:+.1f}" for v in (gt, pulled))
+
+
 def _shift(shift: list[float | None] | None) -> str:
     return "-" if shift is None else " / ".join("-" if v is None else f"{v:+.1f}" for v in shift)
 
@@ -279,10 +305,12 @@ def write_markdown(records: list[dict[str, Any]], path: Path) -> None:
              *(_pct(r["RR"][name]) for name in POSES), *(r["reasons"][reason] for reason in REASONS)]
             for r in records]
     side_headers = ["checkpoint", "side", "pairs", "correspondences", "inliers (5 cm)", "GT consensus",
-                    "found consensus", "GT consensus spread px", "inliers' radial scale", "camera shift cm (x / y / z)"]
+                    "found consensus", "GT consensus spread px", "inliers' radial scale", "camera shift cm (x / y / z)",
+                    "depth offset cm: GT consensus / pulled"]
     sides = [[f"`{r['checkpoint']}`", side, r[side]["pairs"], *(_num(r[side][key]) for key in (
               "correspondences", "inliers", "gt_consensus", "found_consensus", "gt_consensus_spread_px")),
-              _scale(r[side].get("inlier_radial_scale")), _shift(r[side].get("camera_shift_cm"))]
+              _scale(r[side].get("inlier_radial_scale")), _shift(r[side].get("camera_shift_cm")),
+              _offsets(r[side].get("depth_offset_gt_consensus_m"), r[side].get("depth_offset_pulled_m"))]
              for r in records for side in ("registered", "failed")]
     commits = ", ".join(sorted({r["git_commit"] for r in records}))
     machines = "; ".join(sorted({r["machine"] for r in records}))
@@ -295,7 +323,9 @@ def write_markdown(records: list[dict[str, Any]], path: Path) -> None:
         "pose RANSAC returned; camera shift: the median over the pairs of where RANSAC's camera centre sits from "
         "the GT one, in the GT camera's axes (x right, y down, z forward); radial scale: of the inliers' pixels "
         "about the principal point against their points' GT projections (`radial_scale`; below 1: nearer the "
-        f"centre). Commits {commits}; {machines}.",
+        "centre); depth offset: a matched point's depth in the GT camera minus the query depth at its pixel "
+        "(negative: in front of the surface), medians over the GT consensus and over the matches the found "
+        f"pose gathers that the GT pose rejects (pulled). Commits {commits}; {machines}.",
         "",
         "`python benchmarks/rr_limits.py CKPT ...`",
         "",

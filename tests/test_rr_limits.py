@@ -56,6 +56,7 @@ def test_a_pair_with_a_clear_consensus_registers_from_every_set() -> None:
     assert row["correspondences"] == 100 and 60 <= row["gt_consensus"] < 100 and row["inliers"] >= 60
     assert row["found_consensus"] >= 60
     assert row["gt_consensus_spread_px"] > 50  # spread over a 320 x 240 image
+    assert row["depth_offset_gt_consensus_m"] == pytest.approx(0.0, abs=1e-3)  # on the wall the depth map sees
 
 
 def test_a_pair_without_enough_correct_matches_fails_for_too_few() -> None:
@@ -80,7 +81,8 @@ def test_the_first_reason_that_holds(gt: int, gt_registers: bool, found: int, rm
 def test_the_summary_counts_reasons_and_rr_per_set(tmp_path: Path) -> None:
     def row(protocol: bool, gt: bool, reason: str | None) -> dict:
         return {"pair_id": "p", "correspondences": 100, "inliers": 30, "gt_consensus": 25, "found_consensus": 20,
-                "gt_consensus_spread_px": 40.0, "inlier_radial_scale": 0.95, "registered_protocol": protocol,
+                "gt_consensus_spread_px": 40.0, "inlier_radial_scale": 0.95,
+                "depth_offset_gt_consensus_m": 0.0, "depth_offset_pulled_m": -0.04, "registered_protocol": protocol,
                 "registered_gt_consensus": gt,
                 "registered_inliers": gt, "reason": reason, "rmse_protocol": 0.05 if protocol else 0.15,
                 "protocol_error": {"rotation_deg": 1.0, "camera_shift_m": [0.01, -0.02, 0.03]}}
@@ -93,7 +95,7 @@ def test_the_summary_counts_reasons_and_rr_per_set(tmp_path: Path) -> None:
     rr_limits.write_markdown([record], tmp_path / "rr_limits.md")
     text = (tmp_path / "rr_limits.md").read_text()
     assert "| `run/checkpoints/last.ckpt` | matr_baseline | 0 | 4 | 25.0 | 75.0 | 75.0 | 0 | 1 | 2 | 0 | 0 |" in text
-    assert "| `run/checkpoints/last.ckpt` | failed | 3 | 100 | 30 | 25 | 20 | 40 | 0.950 | +1.0 / -2.0 / +3.0 |" in text
+    assert "| `run/checkpoints/last.ckpt` | failed | 3 | 100 | 30 | 25 | 20 | 40 | 0.950 | +1.0 / -2.0 / +3.0 | +0.0 / -4.0 |" in text
 
 
 def test_a_missing_checkpoint_is_named_before_anything_runs(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
@@ -125,3 +127,10 @@ def test_the_radial_scale_reads_a_shorter_colour_focal_length() -> None:
     assert rr_limits.radial_scale(corr, cloud_to_image, K.float()) == pytest.approx(1.0, abs=1e-4)
     shrunk = Correspondences(centre + 0.9 * (corr.pixels - centre), corr.points, corr.weights, corr.batch_index)
     assert rr_limits.radial_scale(shrunk, cloud_to_image, K.float()) == pytest.approx(0.9, abs=1e-4)
+
+
+def test_depth_offsets_are_negative_in_front_of_the_surface() -> None:
+    corr, depth, cloud_to_image, _ = _scene(10, 0)
+    offsets = rr_limits.depth_offsets(corr, cloud_to_image, depth + 0.1)  # the surface 10 cm farther
+    assert offsets.tolist() == pytest.approx([-0.1] * 10, abs=1e-4)
+    assert torch.isnan(rr_limits.depth_offsets(corr, cloud_to_image, torch.zeros_like(depth))).all()
