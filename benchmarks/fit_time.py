@@ -2,6 +2,7 @@
 
     python benchmarks/fit_time.py [--presets matr_baseline strict_ds] [--steps 300] [--threads 2]
         [--variants in_step loader] [--experiment bench_synthetic_seen_hour] [KEY=VALUE ...]
+    python benchmarks/fit_time.py --tables-only     # the table again from the records
 
 Per preset and variant, runs ``dmm-align train experiment=EXPERIMENT model=PRESET trainer.max_steps=STEPS``
 without validation and without the final test, in a fresh folder under ``benchmarks/runs/fit_time``, one run
@@ -20,6 +21,7 @@ record per preset, variant, steps and commit). Time it on a machine doing nothin
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import shutil
 import subprocess
@@ -73,9 +75,16 @@ def time_run(preset: str, variant: str, steps: int, experiment: str, threads: in
             "wall_s": round(wall, 1)}
 
 
+def _budget(record: dict[str, Any]) -> str:
+    """The record's experiment and its extra overrides, the data root left out (a path of this machine)."""
+    extra = [o for o in record.get("overrides", []) if not o.startswith("data.raw_root=")]
+    return " ".join([f"`{record.get('experiment', '?')}`", *(f"`{o}`" for o in extra)])
+
+
 def markdown(records: list[dict[str, Any]]) -> str:
-    rows = [[r["preset"], r["variant"], str(r["steps"]), f"{r['fit_s']:.0f}", f"{1000 * r['s_per_step']:.0f}",
-             f"{r['projected_3000_min']:.1f}", r["git_commit"], r["machine"]] for r in records]
+    rows = [[r["preset"], _budget(r), r["variant"], str(r["steps"]), f"{r['fit_s']:.0f}",
+             f"{1000 * r['s_per_step']:.0f}", f"{r['projected_3000_min']:.1f}", r["git_commit"], r["machine"]]
+            for r in records]
     return "\n".join([
         "# Training time per step", "",
         "Written by `benchmarks/fit_time.py` from `fit_time.json`; do not edit. Each row one training from "
@@ -83,8 +92,8 @@ def markdown(records: list[dict[str, Any]]) -> str:
         "over the steps (the neighbour-cap calibration and the first steps included), the 3000-step time its "
         "projection. `in_step`: the step loads its pair and builds the point graph; `loader`: one loader worker "
         "does both beside the step.", "",
-        markdown_table(["preset", "variant", "steps", "fit s", "ms / step", "3000 steps, min", "commit", "machine"],
-                       rows),
+        markdown_table(["preset", "budget", "variant", "steps", "fit s", "ms / step", "3000 steps, min", "commit",
+                        "machine"], rows),
         "", f"`{records[-1]['command']}`" if records else "", "",
     ]).rstrip() + "\n"
 
@@ -99,11 +108,18 @@ def main(argv: list[str] | None = None) -> int:
                         help="the budget's experiment (default: %(default)s)")
     parser.add_argument("--out", type=Path, default=OUT, help="record path without suffix (default: %(default)s)")
     parser.add_argument("overrides", nargs="*", metavar="KEY=VALUE", help="extra Hydra overrides for every run")
+    parser.add_argument("--tables-only", action="store_true",
+                        help="rewrite the Markdown table from the JSON records without timing anything")
     add_allow_dirty(parser)
     args = parser.parse_args(argv)
+    out: Path = args.out
+    if args.tables_only:
+        records = json.loads(out.with_suffix(".json").read_text()) if out.with_suffix(".json").is_file() else []
+        out.with_suffix(".md").write_text(markdown(records))
+        print(f"wrote {out.with_suffix('.md')} ({len(records)} records)")
+        return 0
     if args.steps < 1:
         parser.error(f"--steps must be >= 1, got {args.steps}")
-    out: Path = args.out
     commit = require_committed_code(args.allow_dirty, [out.with_suffix(".json"), out.with_suffix(".md")], "--out PATH")
     command = " ".join(["python benchmarks/fit_time.py", "--presets", *args.presets, "--variants", *args.variants,
                         "--steps", str(args.steps), "--threads", str(args.threads), "--experiment", args.experiment,

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import sys
 from pathlib import Path
 
@@ -24,6 +25,17 @@ def test_the_loader_variant_differs_from_the_default_by_the_loader_only(tmp_path
 
 def test_the_table_has_a_row_per_record_with_its_projection() -> None:
     record = {"preset": "strict_ds", "variant": "loader", "steps": 300, "fit_s": 120.0, "s_per_step": 0.4,
-              "projected_3000_min": 20.0, "git_commit": "abc1234", "machine": "a CPU", "command": "python ..."}
+              "projected_3000_min": 20.0, "git_commit": "abc1234", "machine": "a CPU", "command": "python ...",
+              "experiment": "bench_redkitchen_hour", "overrides": ["data=redkitchen", "data.raw_root=/data/rk"]}
     text = fit_time.markdown([record])
-    assert "| strict_ds | loader | 300 | 120 | 400 | 20.0 | abc1234 | a CPU |" in text and "`python ...`" in text
+    assert ("| strict_ds | `bench_redkitchen_hour` `data=redkitchen` | loader | 300 | 120 | 400 | 20.0 | abc1234 | a CPU |"
+            in text and "`python ...`" in text)
+
+
+def test_tables_only_rewrites_the_table_from_the_records(tmp_path) -> None:
+    record = {"preset": "matr_baseline", "variant": "in_step", "steps": 200, "fit_s": 100.0, "s_per_step": 0.5,
+              "projected_3000_min": 25.0, "git_commit": "abc1234", "machine": "a CPU", "command": "python ...",
+              "experiment": "bench_redkitchen_dense_hour", "overrides": []}
+    (tmp_path / "fit_time.json").write_text(json.dumps([record]))
+    assert fit_time.main(["--tables-only", "--out", str(tmp_path / "fit_time")]) == 0
+    assert "| matr_baseline | `bench_redkitchen_dense_hour` | in_step | 200 |" in (tmp_path / "fit_time.md").read_text()
