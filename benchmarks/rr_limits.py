@@ -50,8 +50,9 @@ from _common import (  # noqa: E402
     RESULTS, add_allow_dirty, append_record, machine_info, markdown_table, require_committed_code,
 )
 
-from dmm_align.geometry.camera import sample_depth  # noqa: E402
+from dmm_align.geometry.camera import project, sample_depth  # noqa: E402
 from dmm_align.geometry.dpnp import reprojection_residuals  # noqa: E402
+from dmm_align.geometry.se3 import apply_transform  # noqa: E402
 from dmm_align.metrics.registration import (  # noqa: E402
     Thresholds, correspondence_residuals, get_thresholds, registration_rmse,
 )
@@ -96,10 +97,9 @@ def radial_scale(corr: Correspondences, cloud_to_image: torch.Tensor, intrinsics
     length is shorter than the intrinsics say; PnP with those intrinsics explains it by moving the camera back."""
     if len(corr) < 2:
         return None
-    camera = corr.points.double() @ cloud_to_image[:3, :3].double().T + cloud_to_image[:3, 3].double()
-    projected = camera[:, :2] / camera[:, 2:].clamp_min(1e-6) * torch.diagonal(intrinsics.double())[:2]
     centre = intrinsics[:2, 2].double()
-    matched = corr.pixels.double() - centre
+    projected = project(apply_transform(corr.points.double(), cloud_to_image.double()), intrinsics.double())[0]
+    projected, matched = projected - centre, corr.pixels.double() - centre
     return float((matched * projected).sum() / projected.square().sum().clamp_min(1e-12))
 
 
@@ -107,7 +107,7 @@ def depth_offsets(corr: Correspondences, cloud_to_image: torch.Tensor, depth: to
                   max_depth: float = 6.0) -> torch.Tensor:
     """(K,) each matched point's depth in the GT camera minus the query depth at its pixel (metres; negative:
     the point lies in front of the surface the pixel sees); NaN where the depth is invalid."""
-    z = (corr.points.double() @ cloud_to_image[2, :3].double() + cloud_to_image[2, 3].double())
+    z = apply_transform(corr.points.double(), cloud_to_image.double())[:, 2]
     seen = sample_depth(depth.detach(), corr.pixels.detach().double()).double()
     valid = torch.isfinite(seen) & (seen > 0) & (seen <= max_depth)
     return torch.where(valid, z - seen, torch.full_like(z, float("nan")))
@@ -127,6 +127,7 @@ def image_spread(pixels: torch.Tensor) -> float | None:
 
 
 def _subset(corr: Correspondences, keep: torch.Tensor) -> Correspondences:
+    """The correspondences where ``keep`` (K,) is true."""
     return Correspondences(corr.pixels[keep], corr.points[keep], corr.weights[keep], corr.batch_index[keep])
 
 
@@ -169,6 +170,7 @@ def pair_limits(
         "gt_consensus_spread_px": image_spread(corr.pixels[gt_consensus]),
         "inlier_radial_scale": radial_scale(_subset(corr, inliers), cloud_to_image, intrinsics),
     }
+
     def solve(subset: Correspondences) -> tuple[torch.Tensor | None, float | None]:
         return _solve(solver, subset, intrinsics, points, cloud_to_image, iterations)
 
@@ -179,15 +181,14 @@ def pair_limits(
     row["registered_protocol"] = registers(row["rmse_protocol"])
     for name, keep in (("gt_consensus", gt_consensus), ("inliers", inliers)):
         row[f"registered_{name}"] = int(keep.sum()) >= 4 and registers(solve(_subset(corr, keep))[1])
-    found = 0 if estimate is None else int((pixel_residuals(estimate, corr, intrinsics) < pixel_threshold).sum())
+    found = torch.zeros_like(gt_consensus) if estimate is None else (
+        pixel_residuals(estimate, corr, intrinsics) < pixel_threshold)
+    row["found_consensus"] = int(found.sum())
     row["protocol_error"] = None if estimate is None else pose_error(estimate, cloud_to_image)
     # the matches the found pose gathers that the GT pose rejects: where their points lie along the view ray
     offsets = depth_offsets(corr, cloud_to_image, depth, max_depth)
-    pulled = torch.zeros_like(gt_consensus) if estimate is None else (
-        (pixel_residuals(estimate, corr, intrinsics) < pixel_threshold) & ~gt_consensus)
     row["depth_offset_gt_consensus_m"] = _nan_median(offsets[gt_consensus])
-    row["depth_offset_pulled_m"] = _nan_median(offsets[pulled])
-    row["found_consensus"] = found
+    row["depth_offset_pulled_m"] = _nan_median(offsets[found & ~gt_consensus])
     row["reason"] = None if row["registered_protocol"] else failure_reason(row, thresholds.rmse_m)
     return row
 
