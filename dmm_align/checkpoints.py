@@ -104,6 +104,9 @@ def checkpoint_version(checkpoint: dict[str, Any]) -> int:
     return int(checkpoint.get(CONFIG_VERSION_KEY, 1))
 
 
+_RESNET_FPN = f"{_PKG}.image.resnet_fpn.ResNetFPN"
+
+
 def migrate_config(config: dict[str, Any], version: int) -> dict[str, Any]:
     """A run config of layout ``version`` in the current layout (a new dict; the input is left as it is).
 
@@ -115,6 +118,10 @@ def migrate_config(config: dict[str, Any], version: int) -> dict[str, Any]:
     config = copy.deepcopy(config)
     if version == 1 and "model" in config:
         config["model"] = _model_v1_to_v2(config["model"])
+    image_backbone = (config.get("model") or {}).get("image_backbone")
+    if isinstance(image_backbone, dict) and image_backbone.get("_target_") == _RESNET_FPN:
+        # written before the encoder had a precision: it computed in float32
+        image_backbone.setdefault("precision", "float32")
     return config
 
 

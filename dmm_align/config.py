@@ -64,6 +64,9 @@ class DataSchema:
     num_workers: int = 0
     # the loader (its workers) builds each batch's point graph with the model's recipe
     pyramid_in_loader: bool = False
+    # decoded images and depths kept in memory per split and process, MiB (0: none); a frame seen again is not
+    # decoded again (a 640 x 480 image and depth: 1.5 MiB, about 10 ms to decode)
+    frame_cache_mb: float = 1024.0
     augment: AugmentSchema = field(default_factory=AugmentSchema)
     occlusion_ratio: float = 0.0
     occlusion_ball_radius: float = 0.15

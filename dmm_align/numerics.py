@@ -34,12 +34,27 @@ def non_finite(loss: torch.Tensor | None, optimizer: torch.optim.Optimizer, chec
         device = loss.device
     if check_gradients:
         grads = [p.grad for group in optimizer.param_groups for p in group["params"] if p.grad is not None]
-        flags.extend(~torch.isfinite(g).all() for g in grads)
-        if grads and device is None:
-            device = grads[0].device
+        if grads:
+            flags.append(_any_non_finite(grads))
+            device = device if device is not None else grads[0].device
     if not flags:
         return torch.zeros((), device=device)
     return torch.stack([f.to(device) for f in flags]).any().float()
+
+
+def _any_non_finite(tensors: list[torch.Tensor]) -> torch.Tensor:
+    """A 0-dim bool tensor: whether any element of ``tensors`` is NaN / Inf.
+
+    A NaN or Inf element makes its tensor's sum NaN or Inf, so finite sums clear every tensor at once (one
+    reduction each, several times cheaper than an elementwise test per tensor); a tensor whose sum is not
+    finite may only have overflowed, and is tested element by element.
+    """
+    sums = torch.stack([tensor.detach().sum().to(tensors[0].device) for tensor in tensors])
+    suspects = (~torch.isfinite(sums)).nonzero().flatten().tolist()
+    flag = torch.zeros((), dtype=torch.bool, device=tensors[0].device)
+    for index in suspects:
+        flag = flag | ~torch.isfinite(tensors[index]).all().to(flag.device)
+    return flag
 
 
 class NumericalGuard(L.Callback):

@@ -20,7 +20,7 @@ from typing import Any
 import lightning as L
 import torch
 from hydra.utils import instantiate
-from lightning.pytorch.callbacks import ModelCheckpoint
+from lightning.pytorch.callbacks import ModelCheckpoint, ProgressBar
 from lightning.pytorch.utilities.rank_zero import rank_zero_only
 from omegaconf import DictConfig, OmegaConf
 
@@ -227,12 +227,15 @@ def _loggers(cfg: DictConfig) -> list[Any]:
 
 def _callbacks(cfg: DictConfig, training: bool) -> list[L.Callback]:
     callbacks = []
+    progress_bar = bool(OmegaConf.select(cfg, "trainer.enable_progress_bar", default=True))
     for name, conf in (cfg.get("callbacks") or {}).items():
         if conf is None or "_target_" not in conf:
             continue
         callback = instantiate(conf)
         if isinstance(callback, ModelCheckpoint) and not training:
             continue  # checkpoint and milestones: an evaluation writes no checkpoint
+        if isinstance(callback, ProgressBar) and not progress_bar:
+            continue  # Lightning refuses a progress bar callback when the bar is off
         callbacks.append(callback)
     return callbacks
 

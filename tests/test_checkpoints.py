@@ -90,3 +90,13 @@ def test_model_override_of_a_key_the_checkpoint_lacks_names_it() -> None:
 
     with pytest.raises(CheckpointError, match=r"model_override\.loop\.iteratoins: the checkpoint's model config has no key"):
         load_model_from_checkpoint(FIXTURE, model_override={"loop": {"iteratoins": 2}})
+
+
+def test_configs_from_before_the_encoder_precision_build_a_float32_encoder() -> None:
+    target = "dmm_align.models.image.resnet_fpn.ResNetFPN"
+    old = {"model": {"image_backbone": {"_target_": target, "in_channels": 1}}}
+    migrated = migrate_config(old, CONFIG_VERSION)
+    assert migrated["model"]["image_backbone"]["precision"] == "float32"
+    assert "precision" not in old["model"]["image_backbone"]  # the stored config is left as it is
+    chosen = {"model": {"image_backbone": {"_target_": target, "precision": "auto"}}}
+    assert migrate_config(chosen, CONFIG_VERSION)["model"]["image_backbone"]["precision"] == "auto"

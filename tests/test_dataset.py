@@ -8,6 +8,7 @@ import torch
 from hydra.utils import instantiate
 
 from dmm_align.config import compose
+from dmm_align.data.dataset import FrameCache
 from dmm_align.geometry import apply_transform, project, sample_depth
 
 
@@ -63,3 +64,33 @@ def test_occlusion_option_removes_points(datamodule) -> None:
         datamodule.occlusion_ratio, datamodule.point_cap = 0.0, 8000
     full = np.load(datamodule.records("test")[0].cloud_file)
     assert 0.5 * len(full) <= len(sample.points) <= 0.6 * len(full)
+
+
+def test_cached_frames_give_the_same_samples_and_stay_unchanged(datamodule) -> None:
+    cached = datamodule.dataset("val")
+    uncached = datamodule.dataset("val")
+    uncached.frame_cache = FrameCache(0)
+    first = cached[1]
+    first.image.add_(1.0)  # a caller writing into its sample leaves the cached frame as it was
+    first.depth.zero_()
+    again, reference = cached[1], uncached[1]
+    assert len(cached.frame_cache) == 2 and len(uncached.frame_cache) == 0
+    for name in ("image", "depth", "points", "image_scale", "intrinsics", "cloud_to_image"):
+        assert torch.equal(getattr(again, name), getattr(reference, name)), name
+
+
+def test_frame_cache_stops_adding_at_its_budget() -> None:
+    cache = FrameCache(budget_mb=2.5 / 1024)  # 2.5 KiB: two frames of 1 KiB fit, the third does not
+    loads = []
+
+    def loader(key: int):
+        def load() -> np.ndarray:
+            loads.append(key)
+            return np.full(256, key, dtype=np.float32)  # 1 KiB
+        return load
+
+    for key in (0, 1, 2, 0, 1, 2):
+        assert (cache.get((key,), loader(key)) == key).all()
+    assert loads == [0, 1, 2, 2] and len(cache) == 2 and cache.used == 2048
+    with pytest.raises(ValueError, match="frame_cache_mb"):
+        FrameCache(-1)

@@ -73,3 +73,33 @@ def test_rejects_bad_sizes() -> None:
 
 def test_registered() -> None:
     assert AXES["image_backbone"].get("resnet_fpn") is ResNetFPN
+
+
+def test_bfloat16_encoder_returns_float32_features_near_the_float32_ones() -> None:
+    torch.manual_seed(0)
+    net = ResNetFPN(1, **TINY).eval()
+    image = torch.randn(1, 1, 64, 96)
+    with torch.no_grad():
+        exact = net(image)
+        net.precision = "bfloat16"
+        rounded = net(image)
+    for name in ("feats_c", "feats_f"):
+        a, b = getattr(exact, name), getattr(rounded, name)
+        assert b.dtype == torch.float32
+        # bfloat16 keeps 8 bits of mantissa: a few parts in a thousand per operation
+        assert (a - b).norm() / a.norm() < 0.05, name
+        assert not torch.equal(a, b), name
+
+
+def test_auto_precision_takes_bfloat16_only_on_a_cpu_that_has_it(monkeypatch: pytest.MonkeyPatch) -> None:
+    from dmm_align.models.image import resnet_fpn
+
+    net = ResNetFPN(1, precision="auto", **TINY)
+    cpu, gpu = torch.device("cpu"), torch.device("cuda")
+    for native in (True, False):
+        monkeypatch.setattr(resnet_fpn, "native_cpu_bfloat16", lambda native=native: native)
+        assert net.compute_dtype(cpu) == (torch.bfloat16 if native else torch.float32)
+        assert net.compute_dtype(gpu) == torch.float32
+    assert ResNetFPN(1, **TINY).compute_dtype(cpu) == torch.float32  # the class default: float32
+    with pytest.raises(ValueError, match="precision must be"):
+        ResNetFPN(1, precision="half", **TINY)

@@ -145,3 +145,20 @@ def test_non_finite_gradients_alone_are_caught() -> None:
     weight.grad = torch.zeros(2)
     assert non_finite(torch.tensor(float("inf")), optimizer) == 1
     assert non_finite(torch.tensor(2.0), optimizer) == 0
+
+
+@pytest.mark.parametrize(
+    ("grad", "expected"),
+    [
+        ([3.0e38, 3.0e38], 0),  # finite, though its float32 sum overflows
+        ([float("inf"), float("-inf")], 1),  # the sum is NaN
+        ([1.0, float("-inf")], 1),
+        ([float("nan"), 1.0], 1),
+    ],
+)
+def test_gradient_check_is_elementwise(grad: list[float], expected: int) -> None:
+    weights = [torch.nn.Parameter(torch.ones(2)), torch.nn.Parameter(torch.ones(2))]
+    optimizer = torch.optim.SGD(weights, lr=0.1)
+    weights[0].grad = torch.zeros(2)
+    weights[1].grad = torch.tensor(grad)
+    assert non_finite(torch.tensor(1.0), optimizer) == expected

@@ -54,6 +54,8 @@ class PairDataModule(L.LightningDataModule):
         pyramid_in_loader: the loader builds each batch's point graph with the model's recipe (in its
             workers with ``num_workers`` > 0, beside the step; :class:`~dmm_align.data.dataset.PairCollate`)
             when the attached model has one (``pyramid_recipe()``); the model builds it otherwise.
+        frame_cache_mb: decoded images and depths each split's dataset keeps in memory, MiB, per process
+            (:class:`~dmm_align.data.dataset.FrameCache`; 0: none).
         augment: :class:`AugmentConfig` fields (training only).
         occlusion_ratio, occlusion_ball_radius: occlusion degradation of every split (0 = off).
         max_pairs: split -> cap on the number of pairs (evenly spaced subset), None for all.
@@ -81,6 +83,7 @@ class PairDataModule(L.LightningDataModule):
         batch_size: int = 1,
         num_workers: int = 0,
         pyramid_in_loader: bool = False,
+        frame_cache_mb: float = 0.0,
         augment: dict[str, Any] | None = None,
         occlusion_ratio: float = 0.0,
         occlusion_ball_radius: float = 0.15,
@@ -105,6 +108,7 @@ class PairDataModule(L.LightningDataModule):
         self.batch_size = batch_size
         self.num_workers = num_workers
         self.pyramid_in_loader = pyramid_in_loader
+        self.frame_cache_mb = frame_cache_mb
         self.augment = AugmentConfig(**dict(augment or {}))
         self.occlusion_ratio = occlusion_ratio
         self.occlusion_ball_radius = occlusion_ball_radius
@@ -192,6 +196,7 @@ class PairDataModule(L.LightningDataModule):
             occlusion_ratio=self.occlusion_ratio,
             occlusion_ball_radius=self.occlusion_ball_radius,
             pose_tolerance=self.pose_tolerance,
+            frame_cache_mb=self.frame_cache_mb,
             seed=self.seed,
         )
 

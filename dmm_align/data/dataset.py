@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -82,6 +82,41 @@ def network_image(image: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     return image[None] if image.ndim == 2 else image.transpose(2, 0, 1)
 
 
+class FrameCache:
+    """Decoded frames kept in memory up to a byte budget, so a frame seen again is not decoded again.
+
+    Decoding a 640 x 480 PNG pair (image and depth) takes about 10 ms on one core, a training step's share
+    that grows as the step gets faster; the training set of a benchmark is a few hundred frames. Frames are
+    added until the budget is spent, then no more (no eviction: a cycling epoch would evict every frame
+    before its next use). Each loader worker holds its own cache. A hit returns a copy, so a caller that
+    writes into its sample cannot change the cached frame.
+
+    Args:
+        budget_mb: the cache's size in MiB (0: no cache).
+    """
+
+    def __init__(self, budget_mb: float) -> None:
+        if budget_mb < 0:
+            raise ValueError(f"frame_cache_mb must be >= 0, got {budget_mb}")
+        self.budget = int(budget_mb * 2**20)
+        self.used = 0
+        self._frames: dict[tuple, np.ndarray] = {}
+
+    def get(self, key: tuple, load: Callable[[], np.ndarray]) -> np.ndarray:
+        """The frame under ``key``, from ``load()`` when not cached (then cached while the budget lasts)."""
+        frame = self._frames.get(key)
+        if frame is not None:
+            return frame.copy()
+        frame = load()
+        if self.used + frame.nbytes <= self.budget:
+            self._frames[key] = frame.copy()
+            self.used += frame.nbytes
+        return frame
+
+    def __len__(self) -> int:
+        return len(self._frames)
+
+
 class PairDataset(Dataset):
     """Loads pairs for the network.
 
@@ -94,6 +129,7 @@ class PairDataset(Dataset):
         occlusion_ratio: share of the cloud removed in local balls (0 = off).
         occlusion_ball_radius: radius of those balls, metres.
         pose_tolerance: rigidity tolerance of the ground truth.
+        frame_cache_mb: decoded images and depths kept in memory, MiB (:class:`FrameCache`; 0: none).
         seed: base seed. Sample ``i`` draws its randomness (point cap, occlusion, augmentation) from
             ``(seed, i, 0)``; when augmenting, from ``(seed, i, 1 + epoch)``, so each epoch sees new
             augmentations and the same sample of the same epoch gets the same ones in every process, worker
@@ -112,6 +148,7 @@ class PairDataset(Dataset):
         occlusion_ratio: float = 0.0,
         occlusion_ball_radius: float = 0.15,
         pose_tolerance: float = 1e-3,
+        frame_cache_mb: float = 0.0,
         seed: int = 0,
     ) -> None:
         self.records = records
@@ -122,6 +159,8 @@ class PairDataset(Dataset):
         self.occlusion_ratio = occlusion_ratio
         self.occlusion_ball_radius = occlusion_ball_radius
         self.pose_tolerance = pose_tolerance
+        self.frame_cache = FrameCache(frame_cache_mb)
+        self._decoded_shapes: dict[Path, tuple[int, int]] = {}
         self.seed = seed
         self.epoch = 0
 
@@ -134,8 +173,20 @@ class PairDataset(Dataset):
             yield cap_points(load_cloud(record.cloud_file), self.point_cap, np.random.default_rng([self.seed, index]))
 
     def _image(self, record: PairRecord) -> tuple[np.ndarray, tuple[int, int]]:
-        image = read_gray(record.image_file) if self.grayscale else read_color(record.image_file)
-        return network_image(image, self.image_size), image.shape[:2]
+        """The network image and the decoded image's (H, W)."""
+
+        def load() -> np.ndarray:
+            image = read_gray(record.image_file) if self.grayscale else read_color(record.image_file)
+            self._decoded_shapes[record.image_file] = image.shape[:2]
+            return network_image(image, self.image_size)
+
+        network = self.frame_cache.get(("image", record.image_file, self.grayscale, self.image_size), load)
+        return network, self._decoded_shapes[record.image_file]
+
+    def _depth(self, record: PairRecord) -> np.ndarray:
+        """(H, W) float32 depth in metres of the query frame."""
+        key = ("depth", record.depth_file, record.depth_scale)
+        return self.frame_cache.get(key, lambda: read_depth(record.depth_file, record.depth_scale))
 
     def sample_rng(self, index: int, epoch: int | None = None) -> np.random.Generator:
         """The generator of sample ``index``'s randomness in ``epoch`` (None: :attr:`epoch`)."""
@@ -147,7 +198,7 @@ class PairDataset(Dataset):
         record = self.records[index]
         rng = self.sample_rng(index, epoch)
         image, original = self._image(record)
-        depth = read_depth(record.depth_file, record.depth_scale)
+        depth = self._depth(record)
         check_depth_matches(depth, record.depth_file, original, record.image_file)
         points = load_cloud(record.cloud_file)
         cloud_to_image = check_rigid(record.cloud_to_image, f"{record.pair_id} cloud_to_image", self.pose_tolerance)

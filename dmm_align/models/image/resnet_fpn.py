@@ -12,19 +12,36 @@ Encoder: a 7x7 stride-2 stem (1/2), then three stages of two basic blocks at 1/2
 
 With ``channels=(128, 256, 512)``, ``coarse_dim=512``, ``fine_dim=128``, ``fine_stride=1`` this is the
 2D3D-MATR image backbone. Widths are arguments only: the module tree is the same at every scale.
+
+``precision="bfloat16"`` runs the encoder under bfloat16 autocast and returns float32 features. On a CPU with
+native bfloat16 arithmetic (AVX512-BF16 or AMX) oneDNN's bfloat16 convolutions take about 60 % of the float32
+time of a training step's forward and backward at ``scale=cpu``; elsewhere they are emulated and slower, so
+``"auto"`` takes bfloat16 only for CPU inputs on such a CPU, float32 otherwise.
 """
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
+from typing import Literal
 
+import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
 from dmm_align.models.features import ImageFeatures
 from dmm_align.registry import AXES
 
-__all__ = ["ConvNormAct", "BasicBlock", "ResNetFPN"]
+__all__ = ["ConvNormAct", "BasicBlock", "ResNetFPN", "Precision", "native_cpu_bfloat16"]
+
+Precision = Literal["float32", "bfloat16", "auto"]
+
+
+@functools.cache
+def native_cpu_bfloat16() -> bool:
+    """Whether this CPU computes bfloat16 natively (AVX512-BF16 or AMX-BF16), not by emulation."""
+    capabilities = torch.cpu.get_capabilities()
+    return bool(capabilities.get("avx512_bf16") or capabilities.get("amx_bf16"))
 
 
 def _groups(num_channels: int, max_groups: int) -> int:
@@ -100,6 +117,8 @@ class ResNetFPN(nn.Module):
         coarse_dim: width of ``feats_c`` (and of the 1/4 decoder level).
         fine_dim: width of ``feats_f``.
         fine_stride: 2 (decode to 1/2, CPU-friendly) or 1 (full resolution, as 2D3D-MATR).
+        precision: the encoder's arithmetic: ``"float32"``, ``"bfloat16"`` (autocast; features returned in
+            float32) or ``"auto"`` (bfloat16 for CPU inputs on a CPU with native bfloat16, else float32).
         norm_groups: GroupNorm groups (at most; reduced to a divisor of narrow widths).
         negative_slope: LeakyReLU slope.
 
@@ -118,17 +137,21 @@ class ResNetFPN(nn.Module):
         coarse_dim: int = 512,
         fine_dim: int = 128,
         fine_stride: int = 2,
+        precision: Precision = "float32",
         norm_groups: int = 32,
         negative_slope: float = 0.2,
     ) -> None:
         super().__init__()
         if fine_stride not in (1, 2):
             raise ValueError(f"fine_stride must be 1 or 2, got {fine_stride}")
+        if precision not in ("float32", "bfloat16", "auto"):
+            raise ValueError(f"precision must be 'float32', 'bfloat16' or 'auto', got {precision!r}")
         if len(channels) != 3:
             raise ValueError(f"channels must have 3 widths (1/2, 1/4, 1/8), got {list(channels)}")
         c0, c1, c2 = (int(c) for c in channels)
         self.in_channels = in_channels
         self.fine_stride = fine_stride
+        self.precision = precision
         self.coarse_dim = coarse_dim
         self.fine_dim = fine_dim
         common = {"norm_groups": norm_groups, "negative_slope": negative_slope}
@@ -156,6 +179,14 @@ class ResNetFPN(nn.Module):
         )
         self.out_proj = ConvNormAct(c0, fine_dim, 1, norm=False, activation=False)
 
+    def compute_dtype(self, device: torch.device) -> torch.dtype:
+        """The dtype the encoder computes in for inputs on ``device`` (see ``precision``)."""
+        if self.precision == "bfloat16":
+            return torch.bfloat16
+        if self.precision == "auto" and device.type == "cpu" and native_cpu_bfloat16():
+            return torch.bfloat16
+        return torch.float32
+
     def forward(self, image: Tensor) -> ImageFeatures:
         """Encodes images.
 
@@ -163,7 +194,7 @@ class ResNetFPN(nn.Module):
             image: (B, in_channels, h, w) network input, h and w divisible by 8.
 
         Returns:
-            :class:`ImageFeatures` with ``feats_c`` (B, coarse_dim, h/8, w/8) and ``feats_f``
+            :class:`ImageFeatures` with float32 ``feats_c`` (B, coarse_dim, h/8, w/8) and ``feats_f``
             (B, fine_dim, h/fine_stride, w/fine_stride).
         """
         if image.ndim != 4 or image.shape[1] != self.in_channels:
@@ -171,7 +202,19 @@ class ResNetFPN(nn.Module):
         height, width = image.shape[-2:]
         if height % 8 or width % 8:
             raise ValueError(f"image size must be divisible by 8, got {height}x{width}")
+        dtype = self.compute_dtype(image.device)
+        if dtype == torch.float32:
+            feats_c, feats_f = self._encode(image)
+        else:
+            with torch.autocast(device_type=image.device.type, dtype=dtype):
+                feats_c, feats_f = self._encode(image)
+        return ImageFeatures(
+            feats_c=feats_c.float(), feats_f=feats_f.float(), stride_c=8, stride_f=self.fine_stride
+        )
 
+    def _encode(self, image: Tensor) -> tuple[Tensor, Tensor]:
+        """(B, in_channels, h, w) -> coarse (B, coarse_dim, h/8, w/8), fine (B, fine_dim, h/s, w/s) maps."""
+        height, width = image.shape[-2:]
         feats_stem = self.stem(image)  # (B, c0, h/2, w/2)
         feats_2 = self.stage1(feats_stem)  # (B, c0, h/2, w/2)
         feats_4 = self.stage2(feats_2)  # (B, c1, h/4, w/4)
@@ -185,4 +228,4 @@ class ResNetFPN(nn.Module):
         if self.fine_stride == 1:
             latent_f = _upsample(latent_f, (height, width))  # (B, c0, h, w)
         feats_f = self.out_proj(self.fuse_f(latent_f))  # (B, fine_dim, h/s, w/s)
-        return ImageFeatures(feats_c=feats_c, feats_f=feats_f, stride_c=8, stride_f=self.fine_stride)
+        return feats_c, feats_f
