@@ -83,6 +83,8 @@ def test_bfloat16_encoder_returns_float32_features_near_the_float32_ones() -> No
         exact = net(image)
         net.precision = "bfloat16"
         rounded = net(image)
+        net.train_precision = "bfloat16"
+        assert torch.equal(net.train()(image).feats_f, rounded.feats_f)
     for name in ("feats_c", "feats_f"):
         a, b = getattr(exact, name), getattr(rounded, name)
         assert b.dtype == torch.float32
@@ -94,12 +96,14 @@ def test_bfloat16_encoder_returns_float32_features_near_the_float32_ones() -> No
 def test_auto_precision_takes_bfloat16_only_on_a_cpu_that_has_it(monkeypatch: pytest.MonkeyPatch) -> None:
     from dmm_align.models.image import resnet_fpn
 
-    net = ResNetFPN(1, precision="auto", **TINY)
+    net = ResNetFPN(1, train_precision="auto", **TINY)
     cpu, gpu = torch.device("cpu"), torch.device("cuda")
     for native in (True, False):
         monkeypatch.setattr(resnet_fpn, "native_cpu_bfloat16", lambda native=native: native)
-        assert net.compute_dtype(cpu) == (torch.bfloat16 if native else torch.float32)
-        assert net.compute_dtype(gpu) == torch.float32
-    assert ResNetFPN(1, **TINY).compute_dtype(cpu) == torch.float32  # the class default: float32
-    with pytest.raises(ValueError, match="precision must be"):
-        ResNetFPN(1, precision="half", **TINY)
+        assert net.compute_dtype(cpu, training=True) == (torch.bfloat16 if native else torch.float32)
+        assert net.compute_dtype(gpu, training=True) == torch.float32
+        assert net.compute_dtype(cpu, training=False) == torch.float32  # evaluation: precision
+    default = ResNetFPN(1, **TINY)  # the class default: float32 both ways
+    assert default.compute_dtype(cpu, True) == default.compute_dtype(cpu, False) == torch.float32
+    with pytest.raises(ValueError, match="train_precision must be"):
+        ResNetFPN(1, train_precision="half", **TINY)

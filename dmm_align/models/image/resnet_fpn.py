@@ -13,10 +13,13 @@ Encoder: a 7x7 stride-2 stem (1/2), then three stages of two basic blocks at 1/2
 With ``channels=(128, 256, 512)``, ``coarse_dim=512``, ``fine_dim=128``, ``fine_stride=1`` this is the
 2D3D-MATR image backbone. Widths are arguments only: the module tree is the same at every scale.
 
-``precision="bfloat16"`` runs the encoder under bfloat16 autocast and returns float32 features. On a CPU with
-native bfloat16 arithmetic (AVX512-BF16 or AMX) oneDNN's bfloat16 convolutions take about 60 % of the float32
-time of a training step's forward and backward at ``scale=cpu``; elsewhere they are emulated and slower, so
-``"auto"`` takes bfloat16 only for CPU inputs on such a CPU, float32 otherwise.
+``train_precision="bfloat16"`` runs the encoder under bfloat16 autocast while training and returns float32
+features; evaluation and inference compute in ``precision`` (float32 unless set). On a CPU with native
+bfloat16 arithmetic (AVX512-BF16 or AMX) oneDNN's bfloat16 convolutions take about 60 % of the float32 time
+of a training step's forward and backward at ``scale=cpu``; elsewhere they are emulated and slower, so
+``"auto"`` takes bfloat16 only for CPU inputs on such a CPU, float32 otherwise. Inference stays float32 by
+default because a fixed checkpoint's registrations are not stable under bfloat16 features: RANSAC on
+slightly moved correspondences flips near-threshold pairs (``benchmarks/results/speedup_equality.md``).
 """
 
 from __future__ import annotations
@@ -117,8 +120,10 @@ class ResNetFPN(nn.Module):
         coarse_dim: width of ``feats_c`` (and of the 1/4 decoder level).
         fine_dim: width of ``feats_f``.
         fine_stride: 2 (decode to 1/2, CPU-friendly) or 1 (full resolution, as 2D3D-MATR).
-        precision: the encoder's arithmetic: ``"float32"``, ``"bfloat16"`` (autocast; features returned in
-            float32) or ``"auto"`` (bfloat16 for CPU inputs on a CPU with native bfloat16, else float32).
+        precision: the encoder's arithmetic in evaluation and inference: ``"float32"``, ``"bfloat16"``
+            (autocast; features returned in float32) or ``"auto"`` (bfloat16 for CPU inputs on a CPU with
+            native bfloat16, else float32).
+        train_precision: the same while training (``self.training``); None: ``precision``.
         norm_groups: GroupNorm groups (at most; reduced to a divisor of narrow widths).
         negative_slope: LeakyReLU slope.
 
@@ -138,20 +143,23 @@ class ResNetFPN(nn.Module):
         fine_dim: int = 128,
         fine_stride: int = 2,
         precision: Precision = "float32",
+        train_precision: Precision | None = None,
         norm_groups: int = 32,
         negative_slope: float = 0.2,
     ) -> None:
         super().__init__()
         if fine_stride not in (1, 2):
             raise ValueError(f"fine_stride must be 1 or 2, got {fine_stride}")
-        if precision not in ("float32", "bfloat16", "auto"):
-            raise ValueError(f"precision must be 'float32', 'bfloat16' or 'auto', got {precision!r}")
+        for name, value in (("precision", precision), ("train_precision", train_precision)):
+            if value not in ("float32", "bfloat16", "auto") and not (name == "train_precision" and value is None):
+                raise ValueError(f"{name} must be 'float32', 'bfloat16' or 'auto', got {value!r}")
         if len(channels) != 3:
             raise ValueError(f"channels must have 3 widths (1/2, 1/4, 1/8), got {list(channels)}")
         c0, c1, c2 = (int(c) for c in channels)
         self.in_channels = in_channels
         self.fine_stride = fine_stride
         self.precision = precision
+        self.train_precision = precision if train_precision is None else train_precision
         self.coarse_dim = coarse_dim
         self.fine_dim = fine_dim
         common = {"norm_groups": norm_groups, "negative_slope": negative_slope}
@@ -179,11 +187,12 @@ class ResNetFPN(nn.Module):
         )
         self.out_proj = ConvNormAct(c0, fine_dim, 1, norm=False, activation=False)
 
-    def compute_dtype(self, device: torch.device) -> torch.dtype:
-        """The dtype the encoder computes in for inputs on ``device`` (see ``precision``)."""
-        if self.precision == "bfloat16":
+    def compute_dtype(self, device: torch.device, training: bool) -> torch.dtype:
+        """The dtype the encoder computes in for inputs on ``device``, training or not."""
+        precision = self.train_precision if training else self.precision
+        if precision == "bfloat16":
             return torch.bfloat16
-        if self.precision == "auto" and device.type == "cpu" and native_cpu_bfloat16():
+        if precision == "auto" and device.type == "cpu" and native_cpu_bfloat16():
             return torch.bfloat16
         return torch.float32
 
@@ -202,7 +211,7 @@ class ResNetFPN(nn.Module):
         height, width = image.shape[-2:]
         if height % 8 or width % 8:
             raise ValueError(f"image size must be divisible by 8, got {height}x{width}")
-        dtype = self.compute_dtype(image.device)
+        dtype = self.compute_dtype(image.device, self.training)
         if dtype == torch.float32:
             feats_c, feats_f = self._encode(image)
         else:
