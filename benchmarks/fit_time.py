@@ -1,11 +1,12 @@
 """Training time of a budget, the final test excluded: presets x loader variants, each trained from scratch.
 
     python benchmarks/fit_time.py [--presets matr_baseline strict_ds] [--steps 300] [--threads 2]
-        [--variants in_step loader] [--experiment bench_synthetic_seen_hour] [KEY=VALUE ...]
+        [--variants in_step loader] [--experiment bench_synthetic_seen_hour] [--with-test] [KEY=VALUE ...]
     python benchmarks/fit_time.py --tables-only     # the table again from the records
 
 Per preset and variant, runs ``dmm-align train experiment=EXPERIMENT model=PRESET trainer.max_steps=STEPS``
-without validation and without the final test, in a fresh folder under ``benchmarks/runs/fit_time``, one run
+without validation and without the final test (``--with-test``: with it, after the fit and not timed), in a
+fresh folder under ``benchmarks/runs/fit_time`` named by preset, variant, steps and the extra overrides, one run
 at a time (``OMP_NUM_THREADS=--threads``), and reads the fit time the run wrote (``timing.json``). The
 variants are how the data loader runs beside the step:
 
@@ -23,6 +24,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -47,21 +49,30 @@ NO_VALIDATION = ["trainer.val_check_interval=1000000", "trainer.check_val_every_
 
 
 def train_command(preset: str, variant: str, steps: int, experiment: str, run_dir: Path,
-                  extra: list[str]) -> list[str]:
+                  extra: list[str], with_test: bool = False) -> list[str]:
+    skipped = [o for o in NO_VALIDATION if not (with_test and o.startswith("test_after_fit="))]
     return [sys.executable, "-m", "dmm_align.cli.main", "train", f"experiment={experiment}", f"model={preset}",
-            f"trainer.max_steps={steps}", *NO_VALIDATION, *VARIANTS[variant], *extra, f"hydra.run.dir={run_dir}"]
+            f"trainer.max_steps={steps}", *skipped, *VARIANTS[variant], *extra, f"hydra.run.dir={run_dir}"]
+
+
+def run_name(preset: str, variant: str, steps: int, extra: list[str]) -> str:
+    """The run folder's name: preset, variant, steps and the extra overrides (the data root left out)."""
+    slug = "-".join(re.sub(r"[^A-Za-z0-9_.]+", "_", o) for o in extra if not o.startswith("data.raw_root="))
+    return "-".join([preset, variant, str(steps), *([slug] if slug else [])])
 
 
 def time_run(preset: str, variant: str, steps: int, experiment: str, threads: int, extra: list[str],
-             runs: Path = RUNS) -> dict[str, Any]:
-    """One training from scratch; its fit time (``timing.json``) and the wall time of the whole command."""
+             runs: Path = RUNS, with_test: bool = False) -> dict[str, Any]:
+    """One training from scratch; its fit time (``timing.json``), the wall time of the whole command and, with
+    ``with_test``, the final test's overall metrics (its time is not in the fit time)."""
+    from dmm_align.metrics.report import read_metrics_json
     from dmm_align.tasks import fit_seconds
 
-    run_dir = runs / f"{preset}-{variant}-{steps}"
+    run_dir = runs / run_name(preset, variant, steps, extra)
     if run_dir.exists():
         shutil.rmtree(run_dir)
     env = {**os.environ, "OMP_NUM_THREADS": str(threads)}
-    command = train_command(preset, variant, steps, experiment, run_dir, extra)
+    command = train_command(preset, variant, steps, experiment, run_dir, extra, with_test)
     started = time.perf_counter()
     code = subprocess.run(command, env=env, check=False).returncode
     wall = time.perf_counter() - started
@@ -70,9 +81,14 @@ def time_run(preset: str, variant: str, steps: int, experiment: str, threads: in
     fit = fit_seconds(run_dir)
     if fit is None:
         raise SystemExit(f"error: {run_dir}: the run wrote no timing.json")
-    return {"preset": preset, "variant": variant, "steps": steps, "experiment": experiment, "overrides": extra,
-            "threads": threads, "fit_s": fit, "s_per_step": fit / steps, "projected_3000_min": fit / steps * 3000 / 60,
-            "wall_s": round(wall, 1)}
+    record = {"preset": preset, "variant": variant, "steps": steps, "experiment": experiment, "overrides": extra,
+              "threads": threads, "fit_s": fit, "s_per_step": fit / steps, "projected_3000_min": fit / steps * 3000 / 60,
+              "wall_s": round(wall, 1), "run_dir": str(run_dir)}
+    if with_test:
+        metrics = read_metrics_json(run_dir / "metrics.json")
+        record["test"] = {key: metrics["overall"][key] for key in ("IR", "FMR", "RR", "PIR")}
+        record["test_pairs"] = metrics.get("num_pairs")
+    return record
 
 
 def _budget(record: dict[str, Any]) -> str:
@@ -81,19 +97,28 @@ def _budget(record: dict[str, Any]) -> str:
     return " ".join([f"`{record.get('experiment', '?')}`", *(f"`{o}`" for o in extra)])
 
 
+def _test(record: dict[str, Any]) -> str:
+    """The final test's IR and RR of a ``--with-test`` record, '-' for a timing-only one."""
+    test = record.get("test")
+    if not test:
+        return "-"
+    return f"{100 * test['IR']:.1f} / {100 * test['RR']:.1f} ({record.get('test_pairs', '?')})"
+
+
 def markdown(records: list[dict[str, Any]]) -> str:
     rows = [[r["preset"], _budget(r), r["variant"], str(r["steps"]), f"{r['fit_s']:.0f}",
-             f"{1000 * r['s_per_step']:.0f}", f"{r['projected_3000_min']:.1f}", r["git_commit"], r["machine"]]
+             f"{1000 * r['s_per_step']:.0f}", f"{r['projected_3000_min']:.1f}", _test(r), r["git_commit"], r["machine"]]
             for r in records]
     return "\n".join([
         "# Training time per step", "",
         "Written by `benchmarks/fit_time.py` from `fit_time.json`; do not edit. Each row one training from "
         "scratch on its own on the machine, without validation and the final test; ms per step is the fit time "
         "over the steps (the neighbour-cap calibration and the first steps included), the 3000-step time its "
-        "projection. `in_step`: the step loads its pair and builds the point graph; `loader`: one loader worker "
+        "projection (a measurement at 3000 steps); `--with-test` runs keep their final test, after the fit and "
+        "not timed. `in_step`: the step loads its pair and builds the point graph; `loader`: one loader worker "
         "does both beside the step.", "",
-        markdown_table(["preset", "budget", "variant", "steps", "fit s", "ms / step", "3000 steps, min", "commit",
-                        "machine"], rows),
+        markdown_table(["preset", "budget", "variant", "steps", "fit s", "ms / step", "3000 steps, min",
+                        "test IR / RR % (pairs)", "commit", "machine"], rows),
         "", f"`{records[-1]['command']}`" if records else "", "",
     ]).rstrip() + "\n"
 
@@ -107,6 +132,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--experiment", default="bench_synthetic_seen_hour",
                         help="the budget's experiment (default: %(default)s)")
     parser.add_argument("--out", type=Path, default=OUT, help="record path without suffix (default: %(default)s)")
+    parser.add_argument("--with-test", action="store_true",
+                        help="keep each run's final test (after the fit, not timed) and record its IR / FMR / RR / PIR")
     parser.add_argument("overrides", nargs="*", metavar="KEY=VALUE", help="extra Hydra overrides for every run")
     parser.add_argument("--tables-only", action="store_true",
                         help="rewrite the Markdown table from the JSON records without timing anything")
@@ -123,11 +150,12 @@ def main(argv: list[str] | None = None) -> int:
     commit = require_committed_code(args.allow_dirty, [out.with_suffix(".json"), out.with_suffix(".md")], "--out PATH")
     command = " ".join(["python benchmarks/fit_time.py", "--presets", *args.presets, "--variants", *args.variants,
                         "--steps", str(args.steps), "--threads", str(args.threads), "--experiment", args.experiment,
-                        *args.overrides])
+                        *(["--with-test"] if args.with_test else []), *args.overrides])
     records: list[dict[str, Any]] = []
     for preset in args.presets:
         for variant in args.variants:
-            record = {**time_run(preset, variant, args.steps, args.experiment, args.threads, args.overrides),
+            record = {**time_run(preset, variant, args.steps, args.experiment, args.threads, args.overrides,
+                                 with_test=args.with_test),
                       "git_commit": commit, "machine": machine_info(), "command": command}
             records = append_record(out.with_suffix(".json"), record, replaces=lambda r, rec=record: all(
                 r.get(k) == rec[k] for k in ("preset", "variant", "steps", "experiment", "overrides", "git_commit")))
