@@ -27,9 +27,18 @@ def test_the_table_has_a_row_per_record_with_its_projection() -> None:
     record = {"preset": "strict_ds", "variant": "loader", "steps": 300, "fit_s": 120.0, "s_per_step": 0.4,
               "projected_3000_min": 20.0, "git_commit": "abc1234", "machine": "a CPU", "command": "python ...",
               "experiment": "bench_redkitchen_hour", "overrides": ["data=redkitchen", "data.raw_root=/data/rk"]}
-    text = fit_time.markdown([record])
-    assert ("| strict_ds | `bench_redkitchen_hour` `data=redkitchen` | loader | 300 | 120 | 400 | 20.0 | abc1234 | a CPU |"
+    tested = {**record, "preset": "matr_baseline", "test": {"IR": 0.1234, "FMR": 0.5, "RR": 0.25, "PIR": 0.6},
+              "test_pairs": 96}
+    text = fit_time.markdown([record, tested])
+    assert ("| strict_ds | `bench_redkitchen_hour` `data=redkitchen` | loader | 300 | 120 | 400 | 20.0 | - | abc1234 | a CPU |"
             in text and "`python ...`" in text)
+    assert "| matr_baseline | `bench_redkitchen_hour` `data=redkitchen` | loader | 300 | 120 | 400 | 20.0 | 12.3 / 25.0 (96) |" in text
+
+
+def test_run_folders_are_named_by_their_overrides() -> None:
+    assert fit_time.run_name("strict_ds", "in_step", 300, []) == "strict_ds-in_step-300"
+    named = fit_time.run_name("strict_ds", "in_step", 3000, ["seed=1", "model.x=a/b", "data.raw_root=/data/rk"])
+    assert named == "strict_ds-in_step-3000-seed_1-model.x_a_b"
 
 
 def test_tables_only_rewrites_the_table_from_the_records(tmp_path) -> None:
