@@ -15,8 +15,8 @@ With ``channels=(128, 256, 512)``, ``coarse_dim=512``, ``fine_dim=128``, ``fine_
 
 ``train_precision="bfloat16"`` runs the encoder under bfloat16 autocast while training and returns float32
 features; evaluation and inference compute in ``precision`` (float32 unless set). On a CPU with native
-bfloat16 arithmetic (AVX512-BF16 or AMX) oneDNN's bfloat16 convolutions take about 60 % of the float32 time
-of a training step's forward and backward at ``scale=cpu``; elsewhere they are emulated and slower, so
+bfloat16 arithmetic (AVX512-BF16 or AMX) the encoder's forward and backward at ``scale=cpu`` take about 60 %
+of their float32 time (oneDNN's bfloat16 convolutions); elsewhere bfloat16 is emulated and slower, so
 ``"auto"`` takes bfloat16 only for CPU inputs on such a CPU, float32 otherwise. Inference stays float32 by
 default because a fixed checkpoint's registrations are not stable under bfloat16 features: RANSAC on
 slightly moved correspondences flips near-threshold pairs (``benchmarks/results/speedup_equality.md``).
