@@ -22,9 +22,9 @@ numerical_guard:
   _target_: dmm_align.numerics.NumericalGuard
   max_consecutive_skips: 10
   check_gradients: true
-# the progress bar redraws this many times a second and takes a new value every this many batches (Lightning's
-# default, 100, redraws often enough, with the interpreter lock held, to cost about 2 % of a CPU training
-# step); left out when trainer.enable_progress_bar is false
+# the progress bar redraws this many times a second and takes a new value every this many batches (at
+# Lightning's default, 100, its redraw thread held about 2 % of a CPU training run's profile samples, with the
+# interpreter lock); left out when trainer.enable_progress_bar is false
 progress_bar:
   _target_: lightning.pytorch.callbacks.RichProgressBar
   refresh_rate: 5
