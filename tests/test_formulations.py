@@ -375,6 +375,43 @@ def test_scaling_partial_sinkhorn_is_the_log_space_one_with_its_gradient(dtype: 
             assert (reference - scaled).norm() <= 10 * tolerance * reference.norm()
 
 
+def test_scaling_partial_sinkhorn_gradient_passes_gradcheck() -> None:
+    """The hand-written reverse pass against finite differences, padding and clamped rows included."""
+    from dmm_align.models.matching.formulations import large_negative, scaling_partial_sinkhorn
+
+    row_mask, col_mask = _masks(3, 5, 4, seed=3)
+    real = row_mask[:, :, None] & col_mask[:, None, :]
+    scores = 2.0 * torch.randn(3, 5, 4, dtype=torch.float64, generator=torch.Generator().manual_seed(3))
+    capacity = torch.minimum(row_mask.sum(1), col_mask.sum(1)).clamp_min(1).to(torch.float64)
+    log_mass = (torch.full((3,), 0.7, dtype=torch.float64).log() + capacity.log()).requires_grad_()
+    plan_weight = torch.randn(3, 5, 4, dtype=torch.float64, generator=torch.Generator().manual_seed(4)) * real
+    rows = real.any(2)
+
+    def loss(scores: torch.Tensor, log_mass: torch.Tensor) -> torch.Tensor:
+        result = scaling_partial_sinkhorn(torch.where(real, scores, large_negative(scores.dtype)), log_mass, 7)
+        assert result is not None
+        plan, demand = result
+        return (plan.exp() * plan_weight).sum() + torch.where(rows, demand, 0.0).sigmoid().sum()
+
+    assert torch.autograd.gradcheck(loss, (scores.requires_grad_(), log_mass), eps=1e-6, atol=1e-7, rtol=1e-5)
+
+
+def test_scaling_partial_sinkhorn_without_graph_gives_the_same_values() -> None:
+    from dmm_align.models.matching.formulations import large_negative, scaling_partial_sinkhorn
+
+    row_mask, col_mask = _masks(4, 8, 6, seed=5)
+    real = row_mask[:, :, None] & col_mask[:, None, :]
+    scores = 3.0 * torch.randn(4, 8, 6, generator=torch.Generator().manual_seed(5))
+    log_kernel = torch.where(real, scores, large_negative(scores.dtype))
+    log_mass = torch.full((4,), math.log(2.0))
+    with torch.no_grad():
+        plain = scaling_partial_sinkhorn(log_kernel, log_mass, 20)
+    recorded = scaling_partial_sinkhorn(log_kernel.requires_grad_(), log_mass, 20)
+    assert plain is not None and recorded is not None
+    assert all(torch.equal(a, b) for a, b in zip(plain, recorded))
+    assert recorded[0].requires_grad and not plain[0].requires_grad
+
+
 def test_partial_sinkhorn_gives_way_to_the_log_space_where_a_column_underflows() -> None:
     from dmm_align.models.matching.formulations import log_partial_sinkhorn, partial_sinkhorn, scaling_partial_sinkhorn
 

@@ -191,6 +191,21 @@ def unmatched_log_mass(log_entries: Tensor, dim: int, eps: float = UNMATCHED_EPS
     return log1mexp(log_sum)
 
 
+def _kernel_times(kernel: Tensor, columns: Tensor) -> Tensor:
+    """``K x`` per patch pair: (P, R, C) kernel, (P, C) vector -> (P, R).
+
+    A broadcast product and a sum over the contiguous dimension: at the fine stage's (64, 64, 64) in float64
+    on 2 CPU cores that takes about 65 us, a batched matrix-vector product (``torch.bmm`` with one column)
+    about 150 us, most of it per-matrix overhead.
+    """
+    return (kernel * columns[:, None, :]).sum(2)
+
+
+def _kernel_t_times(kernel: Tensor, rows: Tensor) -> Tensor:
+    """``K^T y`` per patch pair: (P, R, C) kernel, (P, R) vector -> (P, C) (as :func:`_kernel_times`)."""
+    return (kernel * rows[:, :, None]).sum(1)
+
+
 def log_sinkhorn(log_kernel: Tensor, log_mu: Tensor, log_nu: Tensor, iterations: int) -> Tensor:
     """Balanced log-space Sinkhorn: scale exp(log_kernel) to row marginals mu and column marginals nu.
 
@@ -216,8 +231,8 @@ def log_sinkhorn(log_kernel: Tensor, log_mu: Tensor, log_nu: Tensor, iterations:
 def scaling_sinkhorn(log_kernel: Tensor, log_mu: Tensor, log_nu: Tensor, iterations: int) -> Tensor | None:
     """:func:`log_sinkhorn`'s iterations in scaling form (``u = mu / K v``, ``v = nu / K^T u``), in float64.
 
-    The same iterates as the log-space form, two batched matrix-vector products per iteration instead of two
-    log-sum-exps over the whole block (several times faster on a CPU). Each row of the kernel is divided by
+    The same iterates as the log-space form, two matrix-vector products per iteration (:func:`_kernel_times`)
+    instead of two log-sum-exps over the whole block (several times faster on a CPU). Each row of the kernel is divided by
     its largest entry, so a row's sum never underflows; a column whose entries all lie more than about 700
     below their rows' largest ones would, and then None is returned (the caller falls back to the log
     space). The values agree with :func:`log_sinkhorn`'s to float32 rounding, not bit for bit.
@@ -232,26 +247,25 @@ def scaling_sinkhorn(log_kernel: Tensor, log_mu: Tensor, log_nu: Tensor, iterati
         return None
     wide = torch.float64
     kernel_log = log_kernel.detach().to(wide)
-    log_mu, log_nu = log_mu.detach().to(wide)[..., None], log_nu.detach().to(wide)[..., None]  # (P, R, 1), (P, C, 1)
-    row_max = kernel_log.amax(dim=2, keepdim=True)  # (P, R, 1)
-    kernel = torch.exp(kernel_log - row_max)  # (P, R, C), every row's largest entry 1
-    kernel_t = kernel.transpose(1, 2).contiguous()
+    log_mu, log_nu = log_mu.detach().to(wide), log_nu.detach().to(wide)  # (P, R), (P, C)
+    row_max = kernel_log.amax(dim=2)  # (P, R)
+    kernel = torch.exp(kernel_log - row_max[:, :, None])  # (P, R, C), every row's largest entry 1
     mu, nu = log_mu.exp(), log_nu.exp()  # padding: 0
     real_row, real_col = mu > 0, nu > 0
     v = torch.ones_like(nu)
     row_sums = torch.ones_like(mu)
     for _ in range(iterations):
-        row_sums = torch.bmm(kernel, v)  # (P, R, 1)
+        row_sums = _kernel_times(kernel, v)  # (P, R)
         u = torch.where(real_row, mu / row_sums, 0.0)  # a fully padded pair's rows sum to 0: 0 / 0 -> 0
-        v = torch.where(real_col, nu / torch.bmm(kernel_t, u), 0.0)  # (P, C, 1)
+        v = torch.where(real_col, nu / _kernel_t_times(kernel, u), 0.0)  # (P, C)
     real_sums = row_sums[real_row]
     if not (torch.isfinite(v).all() and torch.isfinite(real_sums).all() and bool((real_sums > 0).all())
             and bool((v[real_col] > 0).all())):
         return None
     # log u and log v of the unshifted kernel; padding rows and columns keep their log marginals (finite)
-    log_u = torch.where(real_row, log_mu - row_sums.log(), log_mu) - row_max  # (P, R, 1)
-    log_v = torch.where(real_col, v.log(), log_nu)  # (P, C, 1)
-    return (kernel_log + log_u + log_v.transpose(1, 2)).to(log_kernel.dtype)
+    log_u = torch.where(real_row, log_mu - row_sums.log(), log_mu) - row_max  # (P, R)
+    log_v = torch.where(real_col, v.log(), log_nu)  # (P, C)
+    return (kernel_log + log_u[:, :, None] + log_v[:, None, :]).to(log_kernel.dtype)
 
 
 def sinkhorn_without_graph(log_kernel: Tensor, log_mu: Tensor, log_nu: Tensor, iterations: int) -> Tensor:
@@ -587,56 +601,190 @@ class MutualTopK(FineFormulation):
 
 
 
-def scaling_partial_sinkhorn(log_kernel: Tensor, log_mass: Tensor, iterations: int) -> tuple[Tensor, Tensor] | None:
-    """:func:`log_partial_sinkhorn`'s iterations with the kernel's products in scaling form, in float64.
+@dataclass(frozen=True)
+class _PartialTape:
+    """What the reverse pass of :func:`scaling_partial_sinkhorn` reads of its forward iterations, in float64.
 
-    The same iterates: ``K v`` and ``K^T u`` are batched matrix-vector products with the kernel's rows each
-    divided by their largest entry, instead of log-sum-exps over the whole (P, R, C) block at every step;
-    only the (P, R) and (P, C) vectors stay in log space (the total mass is a log-sum-exp over the rows). It
-    keeps the autograd graph: backpropagating through two matrix-vector products per step is several times
-    cheaper than through three log-sum-exps, and the row shift is a constant the plan does not depend on. A
-    real row or column whose sum underflows (its entries all about 700 below their rows' largest ones) returns
-    None, and the caller takes the log space. Values agree with :func:`log_partial_sinkhorn`'s to float32
-    rounding, not bit for bit.
-
-    Args and returns as :func:`log_partial_sinkhorn`, or None where the scaling form underflows.
+    ``kernel`` (P, R, C) is the row-shifted kernel, ``real_row`` / ``real_col`` (P, R) / (P, C) its real rows
+    and columns. The per-iteration vectors are stacked along dim 0 (T = iterations): ``exp_v`` (T + 1, P, C)
+    the column scalings each row product ``K v`` read and ``row_sums`` (T + 1, P, R) those products (the last
+    one the row demand's); ``mass_weights`` (T, P, R) the softmax of the total mass's log-sum-exp; ``pre_u``
+    (T, P, R) and ``pre_v`` (T, P, C) the row and column scalings before their clamps; ``exp_rows`` (T, P, R)
+    the shifted row factors each column product ``K^T u`` read and ``col_sums`` (T, P, C) those products.
     """
-    if iterations < 1:
-        return None
+
+    kernel: Tensor
+    real_row: Tensor
+    real_col: Tensor
+    exp_v: Tensor
+    row_sums: Tensor
+    mass_weights: Tensor
+    pre_u: Tensor
+    exp_rows: Tensor
+    col_sums: Tensor
+    pre_v: Tensor
+
+
+_TAPE_VECTORS = ("exp_v", "row_sums", "mass_weights", "pre_u", "exp_rows", "col_sums", "pre_v")
+
+
+def _partial_scaling_forward(
+    log_kernel: Tensor, log_mass: Tensor, iterations: int, record: bool
+) -> tuple[Tensor, Tensor, bool, _PartialTape | None]:
+    """:func:`scaling_partial_sinkhorn`'s iterations, without an autograd graph.
+
+    Args:
+        log_kernel: (P, R, C) finite log kernel (padding at :func:`large_negative`), no gradient taken here.
+        log_mass: (P,) log total mass.
+        iterations: number of (mass, row, column) steps, >= 1.
+        record: keep the tape of the iterations for :func:`_partial_scaling_backward`.
+
+    Returns:
+        (P, R, C) log plan and (P, R) log row demand in float64, whether a real row or column sum underflowed,
+        and the tape (None without ``record``).
+    """
     wide = torch.float64
     neg = large_negative(log_kernel.dtype) / 2
     real_row = (log_kernel > neg).any(dim=2)  # (P, R)
     real_col = (log_kernel > neg).any(dim=1)  # (P, C)
     kernel_log = log_kernel.to(wide)
-    row_max = kernel_log.detach().amax(dim=2)  # (P, R), a constant shift
+    row_max = kernel_log.amax(dim=2)  # (P, R), a constant shift: the plan does not depend on it
     kernel = torch.exp(kernel_log - row_max[:, :, None])  # (P, R, C), every row's largest entry 1
-    kernel_t = kernel.transpose(1, 2)
     log_mass = log_mass.to(wide)
     log_u = kernel_log.new_zeros(kernel_log.shape[:2])  # (P, R)
     log_v = kernel_log.new_zeros(kernel_log.shape[0], kernel_log.shape[2])  # (P, C)
-    underflow = torch.zeros((), dtype=torch.bool, device=log_kernel.device)
+    tape: dict[str, list[Tensor]] = {name: [] for name in _TAPE_VECTORS}
 
-    def log_k_v(log_v: Tensor) -> tuple[Tensor, Tensor]:
+    def log_k_v(log_v: Tensor) -> Tensor:
         """log (K v) per row: row_max + log (K' v); padding rows, whose sums are never read, at 1."""
-        sums = torch.bmm(kernel, log_v.exp()[:, :, None])[:, :, 0]  # (P, R)
-        return row_max + torch.where(real_row, sums, 1.0).log(), (real_row & (sums <= 0)).any()
+        exp_v = log_v.exp()
+        sums = _kernel_times(kernel, exp_v)  # (P, R)
+        tape["exp_v"].append(exp_v)
+        tape["row_sums"].append(sums)
+        return row_max + torch.where(real_row, sums, 1.0).log()
 
     for _ in range(iterations):
-        log_kv, row_underflow = log_k_v(log_v)
-        log_w = log_mass - torch.logsumexp(log_u + log_kv, dim=1)  # (P,); padding rows' terms underflow
-        log_u = (-log_w[:, None] - log_kv).clamp(max=0.0)
+        log_kv = log_k_v(log_v)
+        mass_terms = log_u + log_kv  # (P, R); padding rows' terms underflow
+        log_total = torch.logsumexp(mass_terms, dim=1)  # (P,)
+        minus_log_w = (log_total - log_mass)[:, None]  # (P, 1), log_w = log s - log (u^T K v)
+        pre_u = minus_log_w - log_kv
+        log_u = pre_u.clamp(max=0.0)
         # log (K^T u)_c = shift + log sum_r K'_rc exp(row_max_r + log u_r - shift), shifted per pair
         row_log = torch.where(real_row, row_max + log_u, neg)  # (P, R)
-        shift = row_log.detach().amax(dim=1, keepdim=True)  # (P, 1)
-        col_sums = torch.bmm(kernel_t, (row_log - shift).exp()[:, :, None])[:, :, 0]  # (P, C)
-        log_v = (-log_w[:, None] - shift - torch.where(real_col, col_sums, 1.0).log()).clamp(max=0.0)
-        log_v = torch.where(real_col, log_v, 0.0)  # as in log space, where a padding column's sum is ~0
-        underflow = underflow | row_underflow | (real_col & (col_sums <= 0)).any()
-    log_kv, row_underflow = log_k_v(log_v)
-    if bool(underflow | row_underflow):
-        return None
+        shift = row_log.amax(dim=1, keepdim=True)  # (P, 1), a constant shift
+        exp_rows = (row_log - shift).exp()
+        col_sums = _kernel_t_times(kernel, exp_rows)  # (P, C)
+        pre_v = (minus_log_w - shift) - torch.where(real_col, col_sums, 1.0).log()
+        log_v = torch.where(real_col, pre_v.clamp(max=0.0), 0.0)  # as in log space, where a padding column's sum is ~0
+        tape["col_sums"].append(col_sums)
+        if record:
+            tape["mass_weights"].append(torch.exp(mass_terms - log_total[:, None]))
+            tape["pre_u"].append(pre_u)
+            tape["exp_rows"].append(exp_rows)
+            tape["pre_v"].append(pre_v)
+    log_kv = log_k_v(log_v)
+    stacked = {name: torch.stack(vectors) for name, vectors in tape.items() if vectors}  # (T [+ 1], P, R or C)
+    underflow = (real_row & (stacked["row_sums"] <= 0)).any() | (real_col & (stacked["col_sums"] <= 0)).any()
+    log_w = -minus_log_w[:, 0]
     log_plan = kernel_log + log_u[:, :, None] + log_v[:, None, :] + log_w[:, None, None]
-    return log_plan.to(log_kernel.dtype), (log_w[:, None] + log_kv).to(log_kernel.dtype)
+    log_demand = log_w[:, None] + log_kv
+    tape_out = _PartialTape(kernel, real_row, real_col, **stacked) if record else None
+    return log_plan, log_demand, bool(underflow), tape_out
+
+
+def _partial_scaling_backward(tape: _PartialTape, grad_plan: Tensor, grad_demand: Tensor) -> tuple[Tensor, Tensor]:
+    """The reverse pass of :func:`_partial_scaling_forward`'s iterations, written out.
+
+    The same chain rule autograd would apply to the recorded iterations (clamps pass their gradient where the
+    value is <= 0, as ``torch.clamp``'s does), with one difference in how it is summed: each matrix-vector
+    product adds an outer product to the kernel's gradient, and instead of 2T + 1 (P, R, C) outer products
+    the factors are stacked and summed by one (P, R, 2T + 1) x (P, 2T + 1, C) product.
+
+    Args:
+        tape: the forward iterations.
+        grad_plan: (P, R, C) gradient in the log plan.
+        grad_demand: (P, R) gradient in the log row demand.
+
+    Returns:
+        float64 gradients in the log kernel (P, R, C) and in the log total mass (P,).
+    """
+    kernel, real_row, real_col = tape.kernel, tape.real_row, tape.real_col
+    grad_plan, grad_demand = grad_plan.to(kernel.dtype), grad_demand.to(kernel.dtype)
+    row_factors: list[Tensor] = []  # the kernel's gradient is sum_i row_factors[i] (x) col_factors[i]
+    col_factors: list[Tensor] = []
+
+    def through_row_product(grad_log_kv: Tensor, step: int) -> Tensor:
+        """Back through ``log_kv = row_max + log (K' exp(log_v))``: the gradient in that log_v."""
+        grad_sums = torch.where(real_row, grad_log_kv / tape.row_sums[step], 0.0)  # (P, R)
+        row_factors.append(grad_sums)
+        col_factors.append(tape.exp_v[step])
+        return _kernel_t_times(kernel, grad_sums) * tape.exp_v[step]
+
+    grad_u = grad_plan.sum(2)  # (P, R)
+    grad_w = grad_plan.sum((1, 2)) + grad_demand.sum(1)  # (P,)
+    grad_v = grad_plan.sum(1) + through_row_product(grad_demand, tape.exp_v.shape[0] - 1)  # (P, C)
+    grad_mass = torch.zeros_like(grad_w)
+    for step in reversed(range(tape.pre_u.shape[0])):
+        grad_pre_v = torch.where(real_col & (tape.pre_v[step] <= 0), grad_v, 0.0)
+        grad_w = grad_w - grad_pre_v.sum(1)
+        grad_col_sums = torch.where(real_col, -grad_pre_v / tape.col_sums[step], 0.0)  # (P, C)
+        row_factors.append(tape.exp_rows[step])
+        col_factors.append(grad_col_sums)
+        grad_rows = _kernel_times(kernel, grad_col_sums) * tape.exp_rows[step]
+        grad_u = grad_u + torch.where(real_row, grad_rows, 0.0)
+        grad_pre_u = torch.where(tape.pre_u[step] <= 0, grad_u, 0.0)
+        grad_w = grad_w - grad_pre_u.sum(1)
+        grad_mass = grad_mass + grad_w
+        grad_terms = -grad_w[:, None] * tape.mass_weights[step]  # through the total mass's log-sum-exp
+        grad_u = grad_terms  # the previous step's log_u
+        grad_v = through_row_product(grad_terms - grad_pre_u, step)  # the previous step's log_v
+        grad_w = torch.zeros_like(grad_w)  # each step's log_w is read in its own step only
+    # sum_i a_i b_i^T as one product: (P, R, N) x (P, N, C)
+    grad_kernel = torch.bmm(torch.stack(row_factors).permute(1, 2, 0), torch.stack(col_factors).transpose(0, 1))
+    return grad_plan + grad_kernel * kernel, grad_mass
+
+
+class _ScalingPartialSinkhorn(torch.autograd.Function):
+    """:func:`_partial_scaling_forward` with :func:`_partial_scaling_backward` as its gradient. The third
+    output says whether a sum underflowed (the caller then discards the result)."""
+
+    @staticmethod
+    def forward(ctx, log_kernel: Tensor, log_mass: Tensor, iterations: int) -> tuple[Tensor, Tensor, Tensor]:
+        log_plan, log_demand, underflow, tape = _partial_scaling_forward(log_kernel, log_mass, iterations, record=True)
+        ctx.tape = tape
+        ctx.mass_dtype = log_mass.dtype
+        flag = torch.tensor(underflow)
+        ctx.mark_non_differentiable(flag)
+        return log_plan.to(log_kernel.dtype), log_demand.to(log_kernel.dtype), flag
+
+    @staticmethod
+    def backward(ctx, grad_plan: Tensor, grad_demand: Tensor, _: Tensor) -> tuple[Tensor, Tensor, None]:
+        grad_kernel_log, grad_mass = _partial_scaling_backward(ctx.tape, grad_plan, grad_demand)
+        return grad_kernel_log.to(grad_plan.dtype), grad_mass.to(ctx.mass_dtype), None
+
+
+def scaling_partial_sinkhorn(log_kernel: Tensor, log_mass: Tensor, iterations: int) -> tuple[Tensor, Tensor] | None:
+    """:func:`log_partial_sinkhorn`'s iterations with the kernel's products in scaling form, in float64.
+
+    The same iterates: ``K v`` and ``K^T u`` are matrix-vector products (:func:`_kernel_times`) with the
+    kernel's rows each divided by their largest entry, instead of log-sum-exps over the whole (P, R, C) block at every step;
+    only the (P, R) and (P, C) vectors stay in log space (the total mass is a log-sum-exp over the rows). The
+    gradient is the unrolled iterations' reverse pass, written out (:func:`_partial_scaling_backward`): the
+    iterations keep no autograd graph, and the kernel's gradient is one matrix product instead of an outer
+    product per matrix-vector product. A real row or column whose sum underflows (its entries all about 700
+    below their rows' largest ones) returns None, and the caller takes the log space. Values agree with
+    :func:`log_partial_sinkhorn`'s to float32 rounding, not bit for bit.
+
+    Args and returns as :func:`log_partial_sinkhorn`, or None where the scaling form underflows.
+    """
+    if iterations < 1:
+        return None
+    if torch.is_grad_enabled() and (log_kernel.requires_grad or log_mass.requires_grad):
+        log_plan, log_demand, underflow = _ScalingPartialSinkhorn.apply(log_kernel, log_mass, iterations)
+        return None if bool(underflow) else (log_plan, log_demand)
+    log_plan, log_demand, underflowed, _ = _partial_scaling_forward(log_kernel, log_mass, iterations, record=False)
+    return None if underflowed else (log_plan.to(log_kernel.dtype), log_demand.to(log_kernel.dtype))
 
 
 def partial_sinkhorn(log_kernel: Tensor, log_mass: Tensor, iterations: int) -> tuple[Tensor, Tensor]:
