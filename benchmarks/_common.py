@@ -17,6 +17,7 @@ import os
 import platform
 import subprocess
 import tempfile
+import time
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, Callable
@@ -217,6 +218,25 @@ def markdown_table(headers: list[str], rows: list[list[str]]) -> str:
         if len(row) != len(headers):
             raise ValueError(f"row {row!r} has {len(row)} cells for {len(headers)} headers")
     return "\n".join([line(headers), line(["---"] * len(headers)), *(line(row) for row in rows)])
+
+
+def matmul_rate(threads: int, size: int = 1024, repeats: int = 40,
+                reduce: Callable[[list[float]], float] = min) -> float:
+    """This CPU's float32 matrix-product rate in FLOP/s at ``threads`` threads, from ``repeats`` products:
+    the fastest one by default (a floor is a bound, so it takes the best the CPU showed), or another reduction
+    of their times (``statistics.median``: how fast the machine runs now, on a shared machine)."""
+    import torch
+
+    torch.set_num_threads(threads)
+    a, b = torch.randn(size, size), torch.randn(size, size)
+    for _ in range(5):
+        a @ b
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        a @ b
+        times.append(time.perf_counter() - start)
+    return 2 * size**3 / reduce(times)
 
 
 def model_for_training(cfg: Any) -> tuple[Any, Any]:

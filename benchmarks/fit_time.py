@@ -15,8 +15,9 @@ variants are how the data loader runs beside the step:
   data.pyramid_in_loader=true``) while the step computes.
 
 Records seconds per step (the fit time over the steps, the calibration of the neighbour caps and the first
-steps included) and the projected time of 3000 steps into ``benchmarks/results/fit_time.{json,md}`` (a
-record per preset, variant, steps and commit). Time it on a machine doing nothing else.
+steps included), the projected time of 3000 steps and the machine's speed before and after the run (median
+float32 matrix-product rate, :func:`machine_speed`) into ``benchmarks/results/fit_time.{json,md}`` (a record per
+preset, variant, steps and commit). Time it on a machine doing nothing else.
 """
 
 from __future__ import annotations
@@ -26,6 +27,7 @@ import json
 import os
 import re
 import shutil
+import statistics
 import subprocess
 import sys
 import time
@@ -34,7 +36,7 @@ from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import (  # noqa: E402
-    ROOT, add_allow_dirty, append_record, machine_info, markdown_table, require_committed_code,
+    ROOT, add_allow_dirty, append_record, machine_info, markdown_table, matmul_rate, require_committed_code,
 )
 
 OUT = ROOT / "benchmarks" / "results" / "fit_time"
@@ -73,9 +75,11 @@ def time_run(preset: str, variant: str, steps: int, experiment: str, threads: in
         shutil.rmtree(run_dir)
     env = {**os.environ, "OMP_NUM_THREADS": str(threads)}
     command = train_command(preset, variant, steps, experiment, run_dir, extra, with_test)
+    rate_before = machine_speed(threads)
     started = time.perf_counter()
     code = subprocess.run(command, env=env, check=False).returncode
     wall = time.perf_counter() - started
+    rate_after = machine_speed(threads)
     if code != 0:
         raise SystemExit(f"error: training {preset} ({variant}) exited with {code}; see {run_dir}")
     fit = fit_seconds(run_dir)
@@ -83,12 +87,26 @@ def time_run(preset: str, variant: str, steps: int, experiment: str, threads: in
         raise SystemExit(f"error: {run_dir}: the run wrote no timing.json")
     record = {"preset": preset, "variant": variant, "steps": steps, "experiment": experiment, "overrides": extra,
               "threads": threads, "fit_s": fit, "s_per_step": fit / steps, "projected_3000_min": fit / steps * 3000 / 60,
-              "wall_s": round(wall, 1), "run_dir": str(run_dir)}
+              "wall_s": round(wall, 1), "run_dir": str(run_dir),
+              "matmul_gflops": [round(rate_before / 1e9, 1), round(rate_after / 1e9, 1)]}
     if with_test:
         metrics = read_metrics_json(run_dir / "metrics.json")
         record["test"] = {key: metrics["overall"][key] for key in ("IR", "FMR", "RR", "PIR")}
         record["test_pairs"] = metrics.get("num_pairs")
     return record
+
+
+def machine_speed(threads: int) -> float:
+    """How fast the shared machine runs now: the median float32 rate of 1024^2 matrix products (FLOP/s),
+    measured before and after each run (about a second each), so that runs made hours apart can be read
+    side by side: the same code's step time moves with it."""
+    return matmul_rate(threads, repeats=60, reduce=statistics.median)
+
+
+def _speed(record: dict[str, Any]) -> str:
+    """The record's matrix-product rates before / after the run, '-' for a record without them."""
+    rates = record.get("matmul_gflops")
+    return "-" if not rates else f"{rates[0]:.0f} / {rates[1]:.0f}"
 
 
 def _budget(record: dict[str, Any]) -> str:
@@ -107,7 +125,7 @@ def _test(record: dict[str, Any]) -> str:
 
 def markdown(records: list[dict[str, Any]]) -> str:
     rows = [[r["preset"], _budget(r), r["variant"], str(r["steps"]), f"{r['fit_s']:.0f}",
-             f"{1000 * r['s_per_step']:.0f}", f"{r['projected_3000_min']:.1f}", _test(r), r["git_commit"], r["machine"]]
+             f"{1000 * r['s_per_step']:.0f}", f"{r['projected_3000_min']:.1f}", _test(r), _speed(r), r["git_commit"], r["machine"]]
             for r in records]
     return "\n".join([
         "# Training time per step", "",
@@ -116,9 +134,11 @@ def markdown(records: list[dict[str, Any]]) -> str:
         "over the steps (the neighbour-cap calibration and the first steps included), the 3000-step time its "
         "projection (a measurement at 3000 steps); `--with-test` runs keep their final test, after the fit and "
         "not timed. `in_step`: the step loads its pair and builds the point graph; `loader`: one loader worker "
-        "does both beside the step.", "",
+        "does both beside the step. The machine is shared and its speed moves by half within an hour: each run "
+        "measures the median float32 1024 x 1024 matrix-product rate before and after itself (`machine_speed`); "
+        "compare step times at like rates.", "",
         markdown_table(["preset", "budget", "variant", "steps", "fit s", "ms / step", "3000 steps, min",
-                        "test IR / RR % (pairs)", "commit", "machine"], rows),
+                        "test IR / RR % (pairs)", "matmul GFLOP/s before / after", "commit", "machine"], rows),
         "", f"`{records[-1]['command']}`" if records else "", "",
     ]).rstrip() + "\n"
 

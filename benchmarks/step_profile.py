@@ -36,7 +36,7 @@ from torch.utils.flop_counter import FlopCounterMode
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import (  # noqa: E402
-    RESULTS, add_allow_dirty, append_record, machine_info, markdown_table, model_for_training,
+    RESULTS, add_allow_dirty, append_record, machine_info, markdown_table, matmul_rate, model_for_training,
     require_committed_code,
 )
 
@@ -85,21 +85,6 @@ def stage_times(events: list[Any]) -> dict[str, dict[str, float]]:
             forward["optimizer"] += event.cpu_time_total / 1e3
     names = sorted(set(forward) | set(backward))
     return {name: {"forward_ms": forward.get(name, 0.0), "backward_ms": backward.get(name, 0.0)} for name in names}
-
-
-def matmul_rate(threads: int, size: int = 1024, repeats: int = 40) -> float:
-    """This CPU's peak float32 matrix-product rate in FLOP/s at ``threads`` threads: the fastest of
-    ``repeats`` products (a floor is a bound, so it takes the best the CPU showed, not a typical run)."""
-    torch.set_num_threads(threads)
-    a, b = torch.randn(size, size), torch.randn(size, size)
-    for _ in range(5):
-        a @ b
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        a @ b
-        times.append(time.perf_counter() - start)
-    return 2 * size**3 / min(times)
 
 
 def stage_flops(model: Any, batch: Any) -> dict[str, int]:

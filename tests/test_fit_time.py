@@ -28,11 +28,17 @@ def test_the_table_has_a_row_per_record_with_its_projection() -> None:
               "projected_3000_min": 20.0, "git_commit": "abc1234", "machine": "a CPU", "command": "python ...",
               "experiment": "bench_redkitchen_hour", "overrides": ["data=redkitchen", "data.raw_root=/data/rk"]}
     tested = {**record, "preset": "matr_baseline", "test": {"IR": 0.1234, "FMR": 0.5, "RR": 0.25, "PIR": 0.6},
-              "test_pairs": 96}
+              "test_pairs": 96, "matmul_gflops": [151.2, 98.7]}
     text = fit_time.markdown([record, tested])
-    assert ("| strict_ds | `bench_redkitchen_hour` `data=redkitchen` | loader | 300 | 120 | 400 | 20.0 | - | abc1234 | a CPU |"
+    assert ("| strict_ds | `bench_redkitchen_hour` `data=redkitchen` | loader | 300 | 120 | 400 | 20.0 | - | - | abc1234 | a CPU |"
             in text and "`python ...`" in text)
-    assert "| matr_baseline | `bench_redkitchen_hour` `data=redkitchen` | loader | 300 | 120 | 400 | 20.0 | 12.3 / 25.0 (96) |" in text
+    assert ("| matr_baseline | `bench_redkitchen_hour` `data=redkitchen` | loader | 300 | 120 | 400 | 20.0 | 12.3 / 25.0 (96) "
+            "| 151 / 99 | abc1234 |") in text
+
+
+def test_machine_speed_is_a_positive_rate() -> None:
+    rate = fit_time.machine_speed(1)
+    assert 1e8 < rate < 1e14
 
 
 def test_run_folders_are_named_by_their_overrides() -> None:
