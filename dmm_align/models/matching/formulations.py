@@ -191,19 +191,20 @@ def unmatched_log_mass(log_entries: Tensor, dim: int, eps: float = UNMATCHED_EPS
     return log1mexp(log_sum)
 
 
-def _kernel_times(kernel: Tensor, columns: Tensor) -> Tensor:
-    """``K x`` per patch pair: (P, R, C) kernel, (P, C) vector -> (P, R).
+def _kernel_times(kernel: Tensor, columns: Tensor, work: Tensor) -> Tensor:
+    """``K x`` per patch pair: (P, R, C) kernel, (P, C) vector -> (P, R), with ``work`` (P, R, C) scratch.
 
-    A broadcast product and a sum over the contiguous dimension: at the fine stage's (64, 64, 64) in float64
-    on 2 CPU cores that takes about 65 us, a batched matrix-vector product (``torch.bmm`` with one column)
-    about 150 us, most of it per-matrix overhead.
+    A broadcast product into ``work`` and a sum over the contiguous dimension: at the fine stage's (64, 64, 64)
+    in float64 on 2 CPU cores about 65 us, where a batched matrix-vector product (``torch.bmm`` with one
+    column) takes about 150 us, most of it per-matrix overhead. The scratch is reused across the iterations:
+    a fresh 2 MiB product each time is memory the allocator hands back to the system and faults in again.
     """
-    return (kernel * columns[:, None, :]).sum(2)
+    return torch.mul(kernel, columns[:, None, :], out=work).sum(2)
 
 
-def _kernel_t_times(kernel: Tensor, rows: Tensor) -> Tensor:
+def _kernel_t_times(kernel: Tensor, rows: Tensor, work: Tensor) -> Tensor:
     """``K^T y`` per patch pair: (P, R, C) kernel, (P, R) vector -> (P, C) (as :func:`_kernel_times`)."""
-    return (kernel * rows[:, :, None]).sum(1)
+    return torch.mul(kernel, rows[:, :, None], out=work).sum(1)
 
 
 def log_sinkhorn(log_kernel: Tensor, log_mu: Tensor, log_nu: Tensor, iterations: int) -> Tensor:
@@ -254,10 +255,11 @@ def scaling_sinkhorn(log_kernel: Tensor, log_mu: Tensor, log_nu: Tensor, iterati
     real_row, real_col = mu > 0, nu > 0
     v = torch.ones_like(nu)
     row_sums = torch.ones_like(mu)
+    work = torch.empty_like(kernel)
     for _ in range(iterations):
-        row_sums = _kernel_times(kernel, v)  # (P, R)
+        row_sums = _kernel_times(kernel, v, work)  # (P, R)
         u = torch.where(real_row, mu / row_sums, 0.0)  # a fully padded pair's rows sum to 0: 0 / 0 -> 0
-        v = torch.where(real_col, nu / _kernel_t_times(kernel, u), 0.0)  # (P, C)
+        v = torch.where(real_col, nu / _kernel_t_times(kernel, u, work), 0.0)  # (P, C)
     real_sums = row_sums[real_row]
     if not (torch.isfinite(v).all() and torch.isfinite(real_sums).all() and bool((real_sums > 0).all())
             and bool((v[real_col] > 0).all())):
@@ -654,11 +656,12 @@ def _partial_scaling_forward(
     log_u = kernel_log.new_zeros(kernel_log.shape[:2])  # (P, R)
     log_v = kernel_log.new_zeros(kernel_log.shape[0], kernel_log.shape[2])  # (P, C)
     tape: dict[str, list[Tensor]] = {name: [] for name in _TAPE_VECTORS}
+    work = torch.empty_like(kernel)
 
     def log_k_v(log_v: Tensor) -> Tensor:
         """log (K v) per row: row_max + log (K' v); padding rows, whose sums are never read, at 1."""
         exp_v = log_v.exp()
-        sums = _kernel_times(kernel, exp_v)  # (P, R)
+        sums = _kernel_times(kernel, exp_v, work)  # (P, R)
         tape["exp_v"].append(exp_v)
         tape["row_sums"].append(sums)
         return row_max + torch.where(real_row, sums, 1.0).log()
@@ -674,7 +677,7 @@ def _partial_scaling_forward(
         row_log = torch.where(real_row, row_max + log_u, neg)  # (P, R)
         shift = row_log.amax(dim=1, keepdim=True)  # (P, 1), a constant shift
         exp_rows = (row_log - shift).exp()
-        col_sums = _kernel_t_times(kernel, exp_rows)  # (P, C)
+        col_sums = _kernel_t_times(kernel, exp_rows, work)  # (P, C)
         pre_v = (minus_log_w - shift) - torch.where(real_col, col_sums, 1.0).log()
         log_v = torch.where(real_col, pre_v.clamp(max=0.0), 0.0)  # as in log space, where a padding column's sum is ~0
         tape["col_sums"].append(col_sums)
@@ -710,6 +713,7 @@ def _partial_scaling_backward(tape: _PartialTape, grad_plan: Tensor, grad_demand
         float64 gradients in the log kernel (P, R, C) and in the log total mass (P,).
     """
     kernel, real_row, real_col = tape.kernel, tape.real_row, tape.real_col
+    work = torch.empty_like(kernel)
     grad_plan, grad_demand = grad_plan.to(kernel.dtype), grad_demand.to(kernel.dtype)
     row_factors: list[Tensor] = []  # the kernel's gradient is sum_i row_factors[i] (x) col_factors[i]
     col_factors: list[Tensor] = []
@@ -719,7 +723,7 @@ def _partial_scaling_backward(tape: _PartialTape, grad_plan: Tensor, grad_demand
         grad_sums = torch.where(real_row, grad_log_kv / tape.row_sums[step], 0.0)  # (P, R)
         row_factors.append(grad_sums)
         col_factors.append(tape.exp_v[step])
-        return _kernel_t_times(kernel, grad_sums) * tape.exp_v[step]
+        return _kernel_t_times(kernel, grad_sums, work) * tape.exp_v[step]
 
     grad_u = grad_plan.sum(2)  # (P, R)
     grad_w = grad_plan.sum((1, 2)) + grad_demand.sum(1)  # (P,)
@@ -731,7 +735,7 @@ def _partial_scaling_backward(tape: _PartialTape, grad_plan: Tensor, grad_demand
         grad_col_sums = torch.where(real_col, -grad_pre_v / tape.col_sums[step], 0.0)  # (P, C)
         row_factors.append(tape.exp_rows[step])
         col_factors.append(grad_col_sums)
-        grad_rows = _kernel_times(kernel, grad_col_sums) * tape.exp_rows[step]
+        grad_rows = _kernel_times(kernel, grad_col_sums, work) * tape.exp_rows[step]
         grad_u = grad_u + torch.where(real_row, grad_rows, 0.0)
         grad_pre_u = torch.where(tape.pre_u[step] <= 0, grad_u, 0.0)
         grad_w = grad_w - grad_pre_u.sum(1)
