@@ -16,6 +16,10 @@ defaults:
 
 task_name: eval
 seed: 0
+# keep the memory a step frees in the process for the next step instead of giving it back to the system
+# (glibc malloc, dmm_align/host_memory.py; nothing elsewhere): fewer page faults a step, resident memory
+# near the run's peak
+retain_freed_memory: true
 # a trained checkpoint: the model is rebuilt from the config stored inside it
 ckpt_path: null
 split: test

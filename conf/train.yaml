@@ -23,6 +23,10 @@ ckpt_path: null
 # whose class differs from the checkpoint's keep their initialization. A resumed run ignores it.
 init_weights: null
 test_after_fit: true
+# keep the memory a step frees in the process for the next step instead of giving it back to the system
+# (glibc malloc, dmm_align/host_memory.py; nothing elsewhere): fewer page faults a step, resident memory
+# near the run's peak
+retain_freed_memory: true
 # RANSAC iterations of the final test (the protocol's 50000)
 test_ransac_iterations: ${protocol.ransac_iterations}
 

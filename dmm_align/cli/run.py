@@ -30,6 +30,10 @@ def _run(task: str, cfg: DictConfig) -> float | None:
     from dmm_align.data.errors import DataError
     from dmm_align.tasks import evaluate, train
 
+    if cfg.get("retain_freed_memory", False):
+        from dmm_align.host_memory import retain_freed_memory
+
+        retain_freed_memory()
     try:
         summary = train(cfg) if task == "train" else evaluate(cfg)
     except (DataError, CheckpointError) as error:  # bad input: one message naming the file, no traceback
