@@ -7,8 +7,9 @@ the same pages in again, zeroed, one 4 KiB page at a time. :func:`retain_freed_m
 thresholds, so freed memory stays in the process and the next step reuses it: the resident memory stays
 near the run's peak instead of following each step. On other C libraries it does nothing.
 
-What it saved (``benchmarks/notes/2026-12-25-sinkhorn-products-and-freed-memory.md``): 3 and 6 % of a
-``matr_baseline`` training step, two 300-step runs side by side, 4 000 to 8 000 page faults a step fewer.
+What it saved (``benchmarks/notes/2026-12-25-sinkhorn-products-and-freed-memory.md``): 1 to 6 % of a
+``matr_baseline`` training step (three pairs of 300-step runs side by side), thousands of page faults a
+step fewer.
 """
 
 from __future__ import annotations
@@ -53,7 +54,8 @@ def retain_freed_memory() -> bool:
     if libc is None:
         return False
     settings = {_M_MMAP_THRESHOLD: _MMAP_THRESHOLD, _M_TRIM_THRESHOLD: _TRIM_THRESHOLD, _M_TOP_PAD: _TOP_PAD}
-    taken = all([libc.mallopt(ctypes.c_int(key), ctypes.c_int(value)) == 1 for key, value in settings.items()])
+    results = [libc.mallopt(ctypes.c_int(key), ctypes.c_int(value)) for key, value in settings.items()]
+    taken = all(result == 1 for result in results)
     if not taken:
         log.warning("glibc mallopt refused a setting: freed memory goes back to the system as by default")
     return taken
