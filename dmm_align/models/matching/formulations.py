@@ -627,7 +627,7 @@ class _PartialTape:
     pre_v: Tensor
 
 
-_TAPE_VECTORS = ("exp_v", "row_sums", "mass_weights", "pre_u", "exp_rows", "col_sums", "pre_v")
+_TAPE_VECTORS = tuple(field.name for field in dataclasses.fields(_PartialTape))[3:]
 
 
 def _partial_scaling_forward(
@@ -662,8 +662,9 @@ def _partial_scaling_forward(
         """log (K v) per row: row_max + log (K' v); padding rows, whose sums are never read, at 1."""
         exp_v = log_v.exp()
         sums = _kernel_times(kernel, exp_v, work)  # (P, R)
-        tape["exp_v"].append(exp_v)
-        tape["row_sums"].append(sums)
+        tape["row_sums"].append(sums)  # kept with or without ``record``: the underflow test reads them
+        if record:
+            tape["exp_v"].append(exp_v)
         return row_max + torch.where(real_row, sums, 1.0).log()
 
     for _ in range(iterations):
