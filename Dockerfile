@@ -12,7 +12,7 @@ ENV DEBIAN_FRONTEND=noninteractive \
     VENV=/opt/venv
 
 RUN apt-get update && apt-get install -y --no-install-recommends \
-        python3 python3-venv python3-pip libusb-1.0-0 libgl1 libgomp1 ca-certificates \
+        python3 python3-venv python3-pip libusb-1.0-0 libgl1 libgomp1 ca-certificates gcc libc6-dev \
     && rm -rf /var/lib/apt/lists/*
 
 WORKDIR /app

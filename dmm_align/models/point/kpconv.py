@@ -20,6 +20,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from dmm_align.models.point import native
 from dmm_align.models.point.ops import gather_padded, gather_rows, local_maxpool
 
 __all__ = [
@@ -193,6 +194,10 @@ class KPConv(nn.Module):
         sigma: influence distance of a kernel point.
         bias: add a learned bias.
         chunk_size: queries processed at once (bounds the memory of the influence tensor).
+        fused: aggregate with the fused CPU kernel (:mod:`dmm_align.models.point.native`: influences computed
+            in place, no (M, K, H) or (M, H, C) tensor; 2-3x faster forward and backward on a CPU, the same
+            values to float32 rounding). None: where it is built and the features are float32 on a CPU;
+            True: always (an error where it cannot be); False: never.
     """
 
     def __init__(
@@ -204,8 +209,10 @@ class KPConv(nn.Module):
         sigma: float,
         bias: bool = False,
         chunk_size: int = 32768,
+        fused: bool | None = None,
     ) -> None:
         super().__init__()
+        self.fused = fused
         self.in_channels = in_channels
         self.out_channels = out_channels
         self.kernel_size = kernel_size
@@ -265,6 +272,13 @@ class KPConv(nn.Module):
             (M, C_out) query features.
         """
         weight = self.weights.reshape(self.kernel_size * self.in_channels, self.out_channels)
+        if self._uses_fused(s_feats):
+            kernel_feats = native.kpconv_aggregate(
+                s_feats, q_points, s_points, neighbors, self.kernel_points, self.sigma
+            )  # (M, K, C_in)
+            counts = (neighbors < s_points.shape[0]).sum(1).clamp_min(1)  # (M,)
+            out = kernel_feats.reshape(kernel_feats.shape[0], -1) @ weight / counts[:, None].to(kernel_feats.dtype)
+            return out if self.bias is None else out + self.bias
         padded_feats = torch.cat([s_feats, s_feats.new_zeros(1, s_feats.shape[1])], dim=0)  # (N + 1, C_in)
         outputs = []
         for start in range(0, max(q_points.shape[0], 1), self.chunk_size):
@@ -279,6 +293,20 @@ class KPConv(nn.Module):
         if self.bias is not None:
             out = out + self.bias
         return out
+
+    def _uses_fused(self, s_feats: Tensor) -> bool:
+        """Whether this call aggregates with the fused kernel (see ``fused``)."""
+        if self.fused is False:
+            return False
+        eligible = s_feats.device.type == "cpu" and s_feats.dtype == torch.float32
+        if self.fused is None:
+            return eligible and native.native_available()
+        if not eligible:
+            raise ValueError(f"KPConv(fused=True) takes float32 CPU features, got {s_feats.dtype} on {s_feats.device}")
+        if not native.native_available():
+            raise RuntimeError("KPConv(fused=True): the fused kernel could not be built (see the log); fused=None "
+                               "falls back to the PyTorch path")
+        return True
 
     def extra_repr(self) -> str:
         return (
@@ -299,9 +327,10 @@ class KPConvBlock(nn.Module):
         sigma: float,
         norm_groups: int = 32,
         negative_slope: float = 0.2,
+        fused: bool | None = None,
     ) -> None:
         super().__init__()
-        self.conv = KPConv(in_channels, out_channels, kernel_size, radius, sigma)
+        self.conv = KPConv(in_channels, out_channels, kernel_size, radius, sigma, fused=fused)
         self.norm = PackedGroupNorm(out_channels, norm_groups)
         self.act = nn.LeakyReLU(negative_slope, inplace=True)
 
@@ -335,13 +364,14 @@ class KPResidualBlock(nn.Module):
         strided: bool = False,
         norm_groups: int = 32,
         negative_slope: float = 0.2,
+        fused: bool | None = None,
     ) -> None:
         super().__init__()
         self.strided = strided
         mid_channels = max(out_channels // 4, 1)
         self.unary1 = UnaryBlock(in_channels, mid_channels, True, norm_groups, negative_slope)
         self.conv = KPConvBlock(
-            mid_channels, mid_channels, kernel_size, radius, sigma, norm_groups, negative_slope
+            mid_channels, mid_channels, kernel_size, radius, sigma, norm_groups, negative_slope, fused
         )
         self.unary2 = UnaryBlock(mid_channels, out_channels, False, norm_groups, negative_slope)
         self.shortcut = (

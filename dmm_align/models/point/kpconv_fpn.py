@@ -58,6 +58,8 @@ class KPConvFPN(PointBackbone):
         norm_groups: GroupNorm groups (at most; reduced to a divisor of narrow widths).
         negative_slope: LeakyReLU slope.
         search_backend: radius search backend of the pyramid (see :mod:`dmm_align.models.point.ops`).
+        fused_kpconv: every KPConv's ``fused`` (:class:`~dmm_align.models.point.kpconv.KPConv`): None aggregates
+            with the fused CPU kernel where it is built, True always, False never (the PyTorch path).
     """
 
     def __init__(
@@ -76,6 +78,7 @@ class KPConvFPN(PointBackbone):
         norm_groups: int = 32,
         negative_slope: float = 0.2,
         search_backend: SearchBackend = "auto",
+        fused_kpconv: bool | None = None,
     ) -> None:
         super().__init__()
         if num_stages < 2:
@@ -97,6 +100,7 @@ class KPConvFPN(PointBackbone):
         self.coarse_dim = widths[-1]
         self.fine_dim = fine_dim
         common = {"norm_groups": norm_groups, "negative_slope": negative_slope}
+        kpconv = {**common, "fused": fused_kpconv}
 
         def radius(level: int) -> float:
             return radius_factor * voxel_size * 2**level
@@ -107,8 +111,8 @@ class KPConvFPN(PointBackbone):
         stages: list[nn.ModuleList] = [
             nn.ModuleList(
                 [
-                    KPConvBlock(in_channels, init_dim, kernel_size, radius(0), sigma(0), **common),
-                    KPResidualBlock(init_dim, widths[0], kernel_size, radius(0), sigma(0), **common),
+                    KPConvBlock(in_channels, init_dim, kernel_size, radius(0), sigma(0), **kpconv),
+                    KPResidualBlock(init_dim, widths[0], kernel_size, radius(0), sigma(0), **kpconv),
                 ]
             )
         ]
@@ -118,10 +122,10 @@ class KPConvFPN(PointBackbone):
                 nn.ModuleList(
                     [
                         KPResidualBlock(
-                            prev, prev, kernel_size, radius(level - 1), sigma(level - 1), True, **common
+                            prev, prev, kernel_size, radius(level - 1), sigma(level - 1), True, **kpconv
                         ),
-                        KPResidualBlock(prev, width, kernel_size, radius(level), sigma(level), **common),
-                        KPResidualBlock(width, width, kernel_size, radius(level), sigma(level), **common),
+                        KPResidualBlock(prev, width, kernel_size, radius(level), sigma(level), **kpconv),
+                        KPResidualBlock(width, width, kernel_size, radius(level), sigma(level), **kpconv),
                     ]
                 )
             )
