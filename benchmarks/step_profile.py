@@ -9,7 +9,8 @@ script reads the model's own ranges instead of re-running the step's order by ha
 - backward: each autograd node's time (``autograd::engine::evaluate_function: ...``) goes to the stage whose
   range held the forward op that made it (the two share the op's ``sequence_nr``); nodes with no forward op
   in a range (parameter gradient accumulation) are ``other``;
-- the optimizer step (Adam) is timed as ``optimizer``;
+- the optimizer step (the preset's own optimizer, as training builds it; the records of commits up to 4dc25d3
+  timed a per-tensor Adam) is timed as ``optimizer``;
 - FLOP floor: the floating-point operations ``torch.utils.flop_counter.FlopCounterMode`` counts per stage
   module (matrix products and convolutions, forward and backward; elementwise work such as Sinkhorn's
   log-sum-exps is not counted), divided by this CPU's measured float32 matrix-product rate at the same
@@ -107,7 +108,8 @@ def profile_preset(preset: str, args: argparse.Namespace, rate: float) -> dict[s
     torch.manual_seed(args.seed)
     datamodule, model = model_for_training(cfg)
     model.train()
-    optimizer = torch.optim.Adam(model.parameters(), lr=float(cfg.model.optimizer.lr))
+    # the preset's own optimizer, as training builds it (fused Adam: one kernel for every parameter)
+    optimizer = model.optimizer_factory(params=[p for p in model.parameters() if p.requires_grad])
     loader = iter(datamodule.train_dataloader())
     batches = [next(loader) for _ in range(args.warmup + args.repeats)]
 
