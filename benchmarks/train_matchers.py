@@ -467,6 +467,7 @@ def write_readme(records: list[dict[str, Any]]) -> None:
         ("Test metrics against training steps", "rr_vs_steps.md"),
         ("What limits RR", "rr_limits.md"),
         ("Training time per step", "fit_time.md"),
+        ("Fused KPConv against the PyTorch path", "kpconv_step_ab.md"),
         ("Generalization against the number of training rooms", "rooms_curve.md"),
     )
     for title, name in sections:
