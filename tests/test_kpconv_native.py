@@ -112,8 +112,7 @@ def test_fused_encoder_matches_the_pytorch_encoder() -> None:
         assert (actual.grad - expected.grad).norm() <= 1e-2 * expected.grad.norm(), name
 
 
-def test_without_the_library_kpconv_falls_back_or_says_why(monkeypatch: pytest.MonkeyPatch,
-                                                            caplog: pytest.LogCaptureFixture) -> None:
+def test_without_the_library_kpconv_falls_back_or_says_why(monkeypatch: pytest.MonkeyPatch) -> None:
     support = _cloud(100, 4)
     neighbors = _neighbors(support, support, 0.1, 12)
     feats = torch.randn(len(support), 4)
