@@ -76,6 +76,24 @@ def test_fused_aggregation_is_deterministic_per_thread_count() -> None:
 
 
 @needs_native
+def test_more_torch_threads_than_the_kernel_takes_still_run() -> None:
+    support = _cloud(200, 6)
+    neighbors = _neighbors(support, support, 0.1, 12)
+    kernel = kernel_points(15, 0.1)
+    feats = torch.randn(len(support), 4, requires_grad=True)
+    threads = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        expected = native.kpconv_aggregate(feats, support, support, neighbors, kernel, 0.08)
+        torch.set_num_threads(native.MAX_THREADS + 6)
+        many = native.kpconv_aggregate(feats, support, support, neighbors, kernel, 0.08)
+        (grad,) = torch.autograd.grad(many, feats, torch.ones_like(many))
+    finally:
+        torch.set_num_threads(threads)
+    assert torch.equal(many, expected) and torch.isfinite(grad).all()
+
+
+@needs_native
 def test_fused_kpconv_matches_the_pytorch_kpconv() -> None:
     torch.manual_seed(0)
     support = _cloud(400, 2)

@@ -139,10 +139,12 @@ static int run_ranges(Task *tasks, int threads, int64_t num_queries, void *(*bod
     return 0;
 }
 
-static int check_sizes(int64_t kernel_size, int64_t kernel_padded, int threads) {
+/* 0 for supported kernel sizes and thread counts (the threads then capped at the queries), else a code. */
+static int check_sizes(int64_t kernel_size, int64_t kernel_padded, int64_t num_queries, int *threads) {
     if (kernel_size < 1 || kernel_padded < kernel_size || kernel_padded > MAX_KERNEL || kernel_padded % LANES)
         return 1;
-    if (threads < 1 || threads > MAX_THREADS) return 2;
+    if (*threads < 1 || *threads > MAX_THREADS) return 2;
+    if (*threads > num_queries) *threads = num_queries > 0 ? (int)num_queries : 1;
     return 0;
 }
 
@@ -151,9 +153,8 @@ int kpconv_aggregate_forward(const float *feats, const float *q_points, const fl
                              const int64_t *neighbors, const float *kernel_t, float sigma,
                              int64_t num_queries, int64_t num_support, int64_t num_neighbors,
                              int64_t kernel_size, int64_t kernel_padded, int64_t channels, int threads, float *out) {
-    const int code = check_sizes(kernel_size, kernel_padded, threads);
+    const int code = check_sizes(kernel_size, kernel_padded, num_queries, &threads);
     if (code) return code;
-    if (threads > num_queries) threads = num_queries > 0 ? (int)num_queries : 1;
     Task tasks[MAX_THREADS];
     for (int i = 0; i < threads; ++i) {
         tasks[i] = (Task){feats, NULL, q_points, s_points, neighbors, kernel_t, 1.0f / sigma,
@@ -168,9 +169,8 @@ int kpconv_aggregate_backward(const float *grad_out, const float *q_points, cons
                               const int64_t *neighbors, const float *kernel_t, float sigma,
                               int64_t num_queries, int64_t num_support, int64_t num_neighbors,
                               int64_t kernel_size, int64_t kernel_padded, int64_t channels, int threads, float *grad_feats) {
-    const int code = check_sizes(kernel_size, kernel_padded, threads);
+    const int code = check_sizes(kernel_size, kernel_padded, num_queries, &threads);
     if (code) return code;
-    if (threads > num_queries) threads = num_queries > 0 ? (int)num_queries : 1;
     const size_t buffer = (size_t)num_support * (size_t)channels;
     float *extra = NULL;
     if (threads > 1 && buffer > 0) {

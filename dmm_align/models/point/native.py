@@ -39,6 +39,9 @@ _SIGNATURE = [_FLOAT_P, _FLOAT_P, _FLOAT_P, _INT64_P, _FLOAT_P, ctypes.c_float, 
 LANES = 16
 """The kernel points are padded to a multiple of this many (one AVX-512 float32 vector) with far points."""
 MAX_KERNEL_POINTS = 64
+MAX_THREADS = 64  # the C side's limit; more torch threads than this run the kernel on 64
+_ERRORS = {1: f"1 to {MAX_KERNEL_POINTS} kernel points", 2: f"1 to {MAX_THREADS} threads",
+           3: "the per-thread gradient buffers could not be allocated"}
 _FAR = 1.0e6  # a padding kernel point's distance: its influence is 0 at any sigma below it
 
 
@@ -127,10 +130,10 @@ def _call(name: str, values: Tensor, q_points: Tensor, s_points: Tensor, neighbo
     code = getattr(library, name)(
         _float_p(values), _float_p(q_points), _float_p(s_points), ctypes.cast(neighbors.data_ptr(), _INT64_P),
         _float_p(kernel_t), float(sigma), num_queries, s_points.shape[0], num_neighbors, kernel_size,
-        kernel_t.shape[1], values.shape[-1], max(1, torch.get_num_threads()), _float_p(out),
+        kernel_t.shape[1], values.shape[-1], min(max(1, torch.get_num_threads()), MAX_THREADS), _float_p(out),
     )
     if code != 0:
-        raise RuntimeError(f"{name} returned {code} ({kernel_size} kernel points, at most {MAX_KERNEL_POINTS})")
+        raise RuntimeError(f"{name}: {_ERRORS.get(code, f'error code {code}')}")
 
 
 class _KPConvAggregate(torch.autograd.Function):
